@@ -1,0 +1,1 @@
+"""One module per ``mirrorlimb`` subcommand: ``run(args) -> int`` (+ ``add_arguments``)."""

@@ -1,0 +1,1 @@
+"""Transports: everything that touches the network. Bad input is counted and dropped here."""

@@ -1,0 +1,1 @@
+"""Session-wide fixtures. Helpers that tests import live in support.py."""

@@ -1,0 +1,31 @@
+"""Shared test helpers (import as `from support import require`).
+
+``require(tool, why)`` skips a test when an external tool is missing on a developer's machine,
+but fails it when ``MIRRORLIMB_REQUIRE_ALL=1`` (set by .ci/run): in CI nothing may skip.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+
+import pytest
+
+REQUIRE_ALL = os.environ.get("MIRRORLIMB_REQUIRE_ALL") == "1"
+
+
+def require(condition: bool, why: str) -> None:
+    """Skip (developer machine) or fail (CI) unless ``condition`` holds."""
+    if condition:
+        return
+    if REQUIRE_ALL:
+        pytest.fail(f"required in CI: {why}")
+    pytest.skip(why)
+
+
+def require_executable(name: str) -> str:
+    """Path of executable ``name``; skip or fail (see :func:`require`) when it is missing."""
+    path = shutil.which(name)
+    require(path is not None, f"{name} not found on PATH")
+    assert path is not None
+    return path
