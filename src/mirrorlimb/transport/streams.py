@@ -1,0 +1,167 @@
+"""Per-stream bookkeeping shared by every transport.
+
+- :class:`LatestSlot`: the newest accepted sample of one stream (no queue: a newer sample
+  replaces an older one), with its sequence number and receive time.
+- :class:`StreamStats`: frame counts, a windowed rate, the last sample's age and drop counters
+  by reason, for ``/api/status``.
+- :class:`RateLimitedLog`: logs bad input at most once per interval per reason, counting the
+  suppressed lines, so a flood of garbage cannot flood the log.
+- :func:`write_json_atomic`: the latest-frame files (temp file + rename, never half written).
+
+Times are ``int`` nanoseconds from a monotonic clock passed in by the caller; nothing here reads
+the clock itself, so tests and replay drive it.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import tempfile
+import threading
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Generic, TypeVar
+
+T = TypeVar("T")
+
+NS_PER_S = 1_000_000_000
+
+
+@dataclass(frozen=True, slots=True)
+class Sample(Generic[T]):
+    """One accepted input sample: the decoded frame, its sequence number and receive time."""
+
+    frame: T
+    seq: int
+    recv_ns: int
+    source: str = ""
+
+
+class LatestSlot(Generic[T]):
+    """Holds the newest sample of one stream; thread-safe (the control tick may run elsewhere)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._sample: Sample[T] | None = None
+        self._version = 0
+
+    def put(self, sample: Sample[T]) -> None:
+        with self._lock:
+            self._sample = sample
+            self._version += 1
+
+    def get(self) -> Sample[T] | None:
+        with self._lock:
+            return self._sample
+
+    def get_versioned(self) -> tuple[int, Sample[T] | None]:
+        """The sample and a counter that changes on every put (to tell new from seen)."""
+        with self._lock:
+            return self._version, self._sample
+
+    def clear(self) -> None:
+        with self._lock:
+            self._sample = None
+            self._version += 1
+
+
+class StreamStats:
+    """Counts for one input stream: accepted frames, rate over a window, drops by reason."""
+
+    def __init__(self, name: str, window_s: float = 2.0) -> None:
+        self.name = name
+        self.frames = 0
+        self.drops: dict[str, int] = {}
+        self.last_recv_ns: int | None = None
+        self._window_ns = int(window_s * NS_PER_S)
+        self._times: deque[int] = deque()
+        self._lock = threading.Lock()
+
+    def accepted(self, recv_ns: int) -> None:
+        with self._lock:
+            self.frames += 1
+            self.last_recv_ns = recv_ns
+            self._times.append(recv_ns)
+            self._trim(recv_ns)
+
+    def dropped(self, reason: str) -> None:
+        with self._lock:
+            self.drops[reason] = self.drops.get(reason, 0) + 1
+
+    def _trim(self, now_ns: int) -> None:
+        limit = now_ns - self._window_ns
+        while self._times and self._times[0] < limit:
+            self._times.popleft()
+
+    def rate_hz(self, now_ns: int) -> float:
+        with self._lock:
+            self._trim(now_ns)
+            n = len(self._times)
+            if n < 2:
+                return 0.0
+            span = max(now_ns - self._times[0], self._times[-1] - self._times[0])
+            return (n - 1) * NS_PER_S / span if span > 0 else 0.0
+
+    def age_ms(self, now_ns: int) -> float | None:
+        last = self.last_recv_ns
+        return None if last is None else (now_ns - last) / 1e6
+
+    def snapshot(self, now_ns: int) -> dict[str, Any]:
+        """JSON-ready summary for /api/status."""
+        age = self.age_ms(now_ns)
+        with self._lock:
+            drops = dict(self.drops)
+            frames = self.frames
+        return {
+            "frames": frames,
+            "rate_hz": round(self.rate_hz(now_ns), 2),
+            "last_age_ms": None if age is None else round(age, 1),
+            "drops": drops,
+            "dropped": sum(drops.values()),
+        }
+
+
+class RateLimitedLog:
+    """At most one log line per ``reason`` per ``interval_s``; suppressed lines are counted."""
+
+    def __init__(self, logger: logging.Logger, interval_s: float = 5.0) -> None:
+        self._logger = logger
+        self._interval_ns = int(interval_s * NS_PER_S)
+        self._last: dict[str, int] = {}
+        self._suppressed: dict[str, int] = {}
+
+    def warning(self, reason: str, now_ns: int, message: str, *args: object) -> bool:
+        """Log unless ``reason`` was logged within the interval; True when a line was written."""
+        last = self._last.get(reason)
+        if last is not None and now_ns - last < self._interval_ns:
+            self._suppressed[reason] = self._suppressed.get(reason, 0) + 1
+            return False
+        extra = self._suppressed.pop(reason, 0)
+        self._last[reason] = now_ns
+        if extra:
+            self._logger.warning(message + " (%d similar suppressed)", *args, extra)
+        else:
+            self._logger.warning(message, *args)
+        return True
+
+
+def write_json_atomic(path: str | Path, obj: Any) -> None:
+    """Write ``obj`` as JSON to ``path`` via a temp file in the same directory and a rename.
+
+    Readers see the old file or the new one, never a partial write.
+    """
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", dir=target.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as fh:
+            json.dump(obj, fh, separators=(",", ":"))
+        os.replace(tmp, target)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
