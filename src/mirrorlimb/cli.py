@@ -41,8 +41,12 @@ def _add_serve_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--udp-port", type=int, help="UDP hand-stream port (default 8090)")
     p.add_argument("--token", help="shared secret (default: random per start)")
     p.add_argument("--record-dir", metavar="DIR", help="where episodes are written")
-    p.add_argument("--udp-legacy", action="store_true", default=None,
-                   help="also accept RealMirror's unauthenticated 729-byte packets")
+    p.add_argument(
+        "--udp-legacy",
+        action="store_true",
+        default=None,
+        help="also accept RealMirror's unauthenticated 729-byte packets",
+    )
     p.add_argument("--cert", metavar="PEM", help="use this certificate instead of the generated")
     p.add_argument("--key", metavar="PEM", help="private key for --cert")
     p.add_argument("--viewer", action="store_true", help="open MuJoCo's viewer (needs a display)")
@@ -68,8 +72,11 @@ def build_parser() -> argparse.ArgumentParser:
         if name == "replay":
             p.add_argument("file", metavar="FILE", help="an MCAP episode")
             p.add_argument("--out", metavar="NEW.mcap", help="write the replayed episode here")
-            p.add_argument("--check", action="store_true",
-                           help="compare replayed commands with the recorded ones")
+            p.add_argument(
+                "--check",
+                action="store_true",
+                help="compare replayed commands with the recorded ones",
+            )
         if name == "info":
             p.add_argument("file", metavar="FILE", help="an MCAP episode")
         if name == "cert":
@@ -116,8 +123,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     module = _command_module(args.command)
     if module is None:
-        print(f"mirrorlimb {args.command}: not built yet in this version ({__version__}).",
-              file=sys.stderr)
+        print(
+            f"mirrorlimb {args.command}: not built yet in this version ({__version__}).",
+            file=sys.stderr,
+        )
         return EXIT_NOT_BUILT
     try:
         return int(module.run(args))

@@ -24,8 +24,14 @@ from typing import Any
 from mirrorlimb.errors import ConfigError
 
 
-def _f(default: Any, *, lo: float | None = None, hi: float | None = None,
-       choices: tuple[Any, ...] | None = None, doc: str = "") -> Any:
+def _f(
+    default: Any,
+    *,
+    lo: float | None = None,
+    hi: float | None = None,
+    choices: tuple[Any, ...] | None = None,
+    doc: str = "",
+) -> Any:
     """A config field with its default, valid range or choices, and a one-line description."""
     meta: dict[str, Any] = {"doc": doc}
     if lo is not None:
@@ -49,10 +55,12 @@ class ServerConfig:
     token: str = _f("", doc="shared secret; empty means a random one per start")
     cert_file: str = _f("", doc="PEM certificate to use instead of the generated one")
     key_file: str = _f("", doc="PEM private key for cert_file")
-    max_message_bytes: int = _f(65536, lo=1024, hi=16 * 1024 * 1024,
-                                doc="larger Socket.IO messages are dropped")
-    max_rate_hz: float = _f(200.0, lo=1.0, hi=10000.0,
-                            doc="per-client, per-event frame rate cap; excess is dropped")
+    max_message_bytes: int = _f(
+        65536, lo=1024, hi=16 * 1024 * 1024, doc="larger Socket.IO messages are dropped"
+    )
+    max_rate_hz: float = _f(
+        200.0, lo=1.0, hi=10000.0, doc="per-client, per-event frame rate cap; excess is dropped"
+    )
     latest_dir: str = _f("", doc="where latest-frame JSON files go; empty = user data dir")
 
 
@@ -64,10 +72,15 @@ class UdpConfig:
     port: int = _f(8090, lo=0, hi=65535, doc="UDP port (0 picks a free one)")
     legacy: bool = _f(False, doc="accept RealMirror's unauthenticated 729-byte packets")
     allow: tuple[str, ...] = _f((), doc="source addresses allowed; empty = any")
-    reorder_window: int = _f(8, lo=0, hi=1024,
-                             doc="late packets within this many sequence numbers are accepted")
-    max_age_ms: float = _f(500.0, lo=1.0, hi=60000.0,
-                           doc="packets whose sender timestamp is older than this are dropped")
+    reorder_window: int = _f(
+        8, lo=0, hi=1024, doc="late packets within this many sequence numbers are accepted"
+    )
+    max_age_ms: float = _f(
+        500.0,
+        lo=1.0,
+        hi=60000.0,
+        doc="packets whose sender timestamp is older than this are dropped",
+    )
 
 
 @dataclass(frozen=True)
@@ -75,8 +88,9 @@ class ControlConfig:
     """The fixed-rate control tick."""
 
     rate_hz: float = _f(100.0, lo=10.0, hi=1000.0, doc="control tick rate")
-    stale_timeout_ms: float = _f(150.0, lo=10.0, hi=5000.0,
-                                 doc="an input stream older than this holds the robot")
+    stale_timeout_ms: float = _f(
+        150.0, lo=10.0, hi=5000.0, doc="an input stream older than this holds the robot"
+    )
 
 
 @dataclass(frozen=True)
@@ -89,8 +103,9 @@ class TeleopConfig:
     position_only: bool = _f(False, doc="ignore input orientation (3-D IK)")
     engage_button: int = _f(1, lo=0, hi=15, doc="xr-standard button held to engage (1 squeeze)")
     closure_button: int = _f(0, lo=0, hi=15, doc="analog button driving hand closure (0 trigger)")
-    finetune_rate_rad_s: float = _f(0.8, lo=0.0, hi=10.0,
-                                    doc="wrist fine-tune speed at full thumbstick deflection")
+    finetune_rate_rad_s: float = _f(
+        0.8, lo=0.0, hi=10.0, doc="wrist fine-tune speed at full thumbstick deflection"
+    )
     home_speed_m_s: float = _f(0.10, lo=0.01, hi=1.0, doc="speed of the move-home chord")
 
 
@@ -100,29 +115,37 @@ class GateConfig:
 
     delta1_m: float = _f(0.001, lo=0.0, hi=0.05, doc="layer 1: raw displacement deadband")
     delta2_m: float = _f(0.001, lo=0.0, hi=0.05, doc="layer 2: IK-side target deadband")
-    epsilon1_rad: float = _f(0.5236, lo=0.01, hi=math.pi,
-                             doc="layer 3: max raw joint-angle jump per frame")
-    epsilon2_rad: float = _f(0.5236, lo=0.01, hi=math.pi,
-                             doc="layer 4: max IK joint jump per frame (RealMirror 30 deg)")
-    position_jump_m: float = _f(0.10, lo=0.005, hi=2.0,
-                                doc="extra layer: max raw end-effector jump per frame")
-    recovery_frames: int = _f(10, lo=1, hi=1000,
-                              doc="consecutive consistent frames that re-accept a relocation")
-    recovery_speed_m_s: float = _f(0.25, lo=0.01, hi=5.0,
-                                   doc="speed of the ramp towards a re-accepted relocation")
+    epsilon1_rad: float = _f(
+        0.5236, lo=0.01, hi=math.pi, doc="layer 3: max raw joint-angle jump per frame"
+    )
+    epsilon2_rad: float = _f(
+        0.5236, lo=0.01, hi=math.pi, doc="layer 4: max IK joint jump per frame (RealMirror 30 deg)"
+    )
+    position_jump_m: float = _f(
+        0.10, lo=0.005, hi=2.0, doc="extra layer: max raw end-effector jump per frame"
+    )
+    recovery_frames: int = _f(
+        10, lo=1, hi=1000, doc="consecutive consistent frames that re-accept a relocation"
+    )
+    recovery_speed_m_s: float = _f(
+        0.25, lo=0.01, hi=5.0, doc="speed of the ramp towards a re-accepted relocation"
+    )
     smoothing: str = _f("kalman", choices=("none", "kalman"), doc="smoother after layer 1")
-    kalman_process_noise: float = _f(1.0, lo=1e-6, hi=1e6,
-                                     doc="constant-velocity model acceleration noise, m/s^2")
-    kalman_measurement_noise_m: float = _f(0.001, lo=1e-6, hi=1.0,
-                                           doc="expected input position noise (1 sigma)")
+    kalman_process_noise: float = _f(
+        1.0, lo=1e-6, hi=1e6, doc="constant-velocity model acceleration noise, m/s^2"
+    )
+    kalman_measurement_noise_m: float = _f(
+        0.001, lo=1e-6, hi=1.0, doc="expected input position noise (1 sigma)"
+    )
 
 
 @dataclass(frozen=True)
 class IkConfig:
     """Arm inverse kinematics."""
 
-    orientation_weight: float = _f(0.3, lo=0.0, hi=100.0,
-                                   doc="metres of position error worth one radian")
+    orientation_weight: float = _f(
+        0.3, lo=0.0, hi=100.0, doc="metres of position error worth one radian"
+    )
     position_only: bool = _f(False, doc="solve for position only")
     max_iterations: int = _f(20, lo=1, hi=1000, doc="iterations per arm per tick")
     damping: float = _f(1e-3, lo=1e-9, hi=10.0, doc="damped least squares lambda")
@@ -137,10 +160,12 @@ class RetargetConfig:
     """Hand retargeting."""
 
     max_iterations: int = _f(10, lo=1, hi=200, doc="optimiser iterations per hand per tick")
-    pinch_threshold_m: float = _f(0.03, lo=0.0, hi=0.2,
-                                  doc="human thumb-index distance below which pinch is driven")
-    hand_scale: float = _f(0.0, lo=0.0, hi=5.0,
-                           doc="robot/human hand size ratio; 0 = calibrate from an open hand")
+    pinch_threshold_m: float = _f(
+        0.03, lo=0.0, hi=0.2, doc="human thumb-index distance below which pinch is driven"
+    )
+    hand_scale: float = _f(
+        0.0, lo=0.0, hi=5.0, doc="robot/human hand size ratio; 0 = calibrate from an open hand"
+    )
 
 
 @dataclass(frozen=True)
@@ -358,4 +383,3 @@ def to_toml(cfg: Config) -> str:
                 comment += f" [{' | '.join(map(str, f.metadata['choices']))}]"
             lines.append(f"{f.name} = {_toml_value(value)}  # {comment}")
     return "\n".join(lines) + "\n"
-

@@ -19,7 +19,8 @@ def normalize_xyzw(q_xyzw: NDArray[np.floating]) -> F64:
     """Unit quaternion(s) with w >= 0 (one canonical sign)."""
     q = np.asarray(q_xyzw, dtype=np.float64)
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    return np.where(q[..., 3:4] < 0.0, -q, q)
+    out: F64 = np.where(q[..., 3:4] < 0.0, -q, q)
+    return out
 
 
 def matrix_from_xyzw(q_xyzw: NDArray[np.floating]) -> F64:
@@ -53,19 +54,50 @@ def xyzw_from_matrix(R: NDArray[np.floating]) -> F64:
     q = np.empty((*R.shape[:-2], 4))
     # Case w largest.
     s = np.sqrt(np.maximum(1.0 + cand[..., 0], 1e-300)) * 2.0
-    qw = np.stack([(R[..., 2, 1] - R[..., 1, 2]) / s, (R[..., 0, 2] - R[..., 2, 0]) / s,
-                   (R[..., 1, 0] - R[..., 0, 1]) / s, 0.25 * s], axis=-1)
+    qw = np.stack(
+        [
+            (R[..., 2, 1] - R[..., 1, 2]) / s,
+            (R[..., 0, 2] - R[..., 2, 0]) / s,
+            (R[..., 1, 0] - R[..., 0, 1]) / s,
+            0.25 * s,
+        ],
+        axis=-1,
+    )
     s = np.sqrt(np.maximum(1.0 + m00 - m11 - m22, 1e-300)) * 2.0
-    qx = np.stack([0.25 * s, (R[..., 0, 1] + R[..., 1, 0]) / s, (R[..., 0, 2] + R[..., 2, 0]) / s,
-                   (R[..., 2, 1] - R[..., 1, 2]) / s], axis=-1)
+    qx = np.stack(
+        [
+            0.25 * s,
+            (R[..., 0, 1] + R[..., 1, 0]) / s,
+            (R[..., 0, 2] + R[..., 2, 0]) / s,
+            (R[..., 2, 1] - R[..., 1, 2]) / s,
+        ],
+        axis=-1,
+    )
     s = np.sqrt(np.maximum(1.0 + m11 - m00 - m22, 1e-300)) * 2.0
-    qy = np.stack([(R[..., 0, 1] + R[..., 1, 0]) / s, 0.25 * s, (R[..., 1, 2] + R[..., 2, 1]) / s,
-                   (R[..., 0, 2] - R[..., 2, 0]) / s], axis=-1)
+    qy = np.stack(
+        [
+            (R[..., 0, 1] + R[..., 1, 0]) / s,
+            0.25 * s,
+            (R[..., 1, 2] + R[..., 2, 1]) / s,
+            (R[..., 0, 2] - R[..., 2, 0]) / s,
+        ],
+        axis=-1,
+    )
     s = np.sqrt(np.maximum(1.0 + m22 - m00 - m11, 1e-300)) * 2.0
-    qz = np.stack([(R[..., 0, 2] + R[..., 2, 0]) / s, (R[..., 1, 2] + R[..., 2, 1]) / s, 0.25 * s,
-                   (R[..., 1, 0] - R[..., 0, 1]) / s], axis=-1)
-    q = np.where((k == 0)[..., None], qw, np.where((k == 1)[..., None], qx,
-                 np.where((k == 2)[..., None], qy, qz)))
+    qz = np.stack(
+        [
+            (R[..., 0, 2] + R[..., 2, 0]) / s,
+            (R[..., 1, 2] + R[..., 2, 1]) / s,
+            0.25 * s,
+            (R[..., 1, 0] - R[..., 0, 1]) / s,
+        ],
+        axis=-1,
+    )
+    q = np.where(
+        (k == 0)[..., None],
+        qw,
+        np.where((k == 1)[..., None], qx, np.where((k == 2)[..., None], qy, qz)),
+    )
     return normalize_xyzw(q)
 
 
@@ -75,12 +107,15 @@ def multiply_xyzw(a_xyzw: NDArray[np.floating], b_xyzw: NDArray[np.floating]) ->
     b = np.asarray(b_xyzw, dtype=np.float64)
     ax, ay, az, aw = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
     bx, by, bz, bw = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    return np.stack([
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-        aw * bw - ax * bx - ay * by - az * bz,
-    ], axis=-1)
+    return np.stack(
+        [
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ],
+        axis=-1,
+    )
 
 
 def conjugate_xyzw(q_xyzw: NDArray[np.floating]) -> F64:

@@ -14,12 +14,14 @@ the clock itself, so tests and replay drive it.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
 import tempfile
 import threading
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Generic, TypeVar
@@ -160,8 +162,45 @@ def write_json_atomic(path: str | Path, obj: Any) -> None:
             json.dump(obj, fh, separators=(",", ":"))
         os.replace(tmp, target)
     except BaseException:
-        try:
+        with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
-        except FileNotFoundError:
-            pass
         raise
+
+
+#: Stream names used in counters and /api/status.
+STREAMS = ("webxr_handle", "webxr_hand", "udp_hand")
+SIDES = ("left", "right")
+
+RawSink = Callable[[str, int, bytes | str], None]
+
+
+class InputHub:
+    """Where every transport puts what it accepted; what the control tick reads.
+
+    One :class:`LatestSlot` per (kind, side): ``handle["left"|"right"]`` holds
+    ``Sample[schema.Handle]`` and ``hand["left"|"right"]`` holds ``Sample[schema.Hand]``, both
+    already in the robot frame. WebXR hands and UDP hands share the ``hand`` slots (the newest
+    wins). ``stats`` has one :class:`StreamStats` per transport stream (see ``STREAMS``).
+
+    ``raw_sink``, when set (by the recorder), receives every wire payload as received,
+    ``(source, recv_ns, payload)``, before it is decoded: what replay re-injects. Sources are
+    ``"socketio:controller-data"``, ``"socketio:hand-data"`` and ``"udp"``.
+    """
+
+    def __init__(self) -> None:
+        self.handle: dict[str, LatestSlot[Any]] = {s: LatestSlot() for s in SIDES}
+        self.hand: dict[str, LatestSlot[Any]] = {s: LatestSlot() for s in SIDES}
+        self.stats: dict[str, StreamStats] = {name: StreamStats(name) for name in STREAMS}
+        self.raw_sink: RawSink | None = None
+
+    def raw(self, source: str, recv_ns: int, payload: bytes | str) -> None:
+        """Pass a wire payload to the raw sink (never raises into the transport)."""
+        sink = self.raw_sink
+        if sink is not None:
+            try:
+                sink(source, recv_ns, payload)
+            except Exception:  # the recorder must never break input handling
+                logging.getLogger(__name__).exception("raw sink failed")
+
+    def snapshot(self, now_ns: int) -> dict[str, Any]:
+        return {name: st.snapshot(now_ns) for name, st in self.stats.items()}
