@@ -1,0 +1,59 @@
+"""The `mirrorlimb` command: help, version, config printing, honest 'not built'."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import tomllib
+
+import pytest
+
+from mirrorlimb import __version__, cli, config
+
+
+def run(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "mirrorlimb.cli", *args], capture_output=True, text=True, timeout=60
+    )
+
+
+def test_help_lists_subcommands() -> None:
+    out = run("--help")
+    assert out.returncode == 0
+    for name in cli.SUBCOMMANDS:
+        assert name in out.stdout
+
+
+@pytest.mark.parametrize("name", list(cli.SUBCOMMANDS))
+def test_each_subcommand_has_help(name: str, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as info:
+        cli.main([name, "--help"])
+    assert info.value.code == 0
+    assert "usage: mirrorlimb " + name in capsys.readouterr().out
+
+
+def test_version(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        cli.main(["--version"])
+    assert __version__ in capsys.readouterr().out
+
+
+def test_config_prints_effective_toml(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["config", "--port", "9444", "--udp-legacy"]) == 0
+    data = tomllib.loads(capsys.readouterr().out)
+    cfg = config.from_dict(data)
+    assert cfg.server.port == 9444 and cfg.udp.legacy is True
+
+
+def test_config_error_is_reported_not_raised(
+    tmp_path: object, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert cli.main(["config", "--port", "99999"]) == 1
+    assert "server.port" in capsys.readouterr().err
+
+
+def test_unbuilt_subcommands_say_so(capsys: pytest.CaptureFixture[str]) -> None:
+    for name in cli.SUBCOMMANDS:
+        if cli._command_module(name) is None:
+            assert cli.main([name] + (["x.mcap"] if name in ("info", "replay") else [])) == 2
+            assert "not built yet" in capsys.readouterr().err
