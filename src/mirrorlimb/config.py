@@ -62,6 +62,15 @@ class ServerConfig:
         200.0, lo=1.0, hi=10000.0, doc="per-client, per-event frame rate cap; excess is dropped"
     )
     latest_dir: str = _f("", doc="where latest-frame JSON files go; empty = user data dir")
+    latest_file_hz: float = _f(
+        30.0, lo=0.0, hi=200.0, doc="latest-frame files are rewritten at most this often; 0 = off"
+    )
+    ping_interval_s: float = _f(
+        10.0, lo=1.0, hi=120.0, doc="Engine.IO ping period (keeps idle headset links alive)"
+    )
+    ping_timeout_s: float = _f(
+        20.0, lo=1.0, hi=300.0, doc="a client silent this long after a ping is dropped"
+    )
 
 
 @dataclass(frozen=True)
@@ -97,24 +106,58 @@ class ControlConfig:
 class TeleopConfig:
     """Operator intent: clutch, relative motion, fine-tune, closure."""
 
-    mode_left: str = _f("handle", choices=("handle", "hand"), doc="input mode of the left arm")
-    mode_right: str = _f("handle", choices=("handle", "hand"), doc="input mode of the right arm")
+    mode_left: str = _f(
+        "auto", choices=("auto", "handle", "hand"),
+        doc="input of the left arm; auto = controller when one is tracked, else the hand",
+    )
+    mode_right: str = _f(
+        "auto", choices=("auto", "handle", "hand"),
+        doc="input of the right arm; auto = controller when one is tracked, else the hand",
+    )
     motion_scale: float = _f(1.0, lo=0.05, hi=10.0, doc="robot motion per metre of hand motion")
     position_only: bool = _f(False, doc="ignore input orientation (3-D IK)")
     engage_button: int = _f(1, lo=0, hi=15, doc="xr-standard button held to engage (1 squeeze)")
+    engage_threshold: float = _f(0.5, lo=0.05, hi=1.0, doc="button value that counts as held")
     closure_button: int = _f(0, lo=0, hi=15, doc="analog button driving hand closure (0 trigger)")
+    roll_plus_button: int = _f(4, lo=0, hi=15, doc="held while engaged: wrist roll + (A/X)")
+    roll_minus_button: int = _f(5, lo=0, hi=15, doc="held while engaged: wrist roll - (B/Y)")
+    reset_button: int = _f(3, lo=0, hi=15, doc="thumbstick press: reset the wrist fine-tune")
     finetune_rate_rad_s: float = _f(
         0.8, lo=0.0, hi=10.0, doc="wrist fine-tune speed at full thumbstick deflection"
     )
+    finetune_max_rad: float = _f(1.2, lo=0.0, hi=3.14, doc="largest fine-tune per axis")
+    stick_deadzone: float = _f(0.15, lo=0.0, hi=0.9, doc="thumbstick deflection ignored")
     home_speed_m_s: float = _f(0.10, lo=0.01, hi=1.0, doc="speed of the move-home chord")
+    home_speed_rad_s: float = _f(0.5, lo=0.01, hi=5.0, doc="joint speed of the move-home chord")
+    discard_hold_ms: float = _f(1000.0, lo=100.0, hi=10000.0,
+                                doc="left thumbstick press held this long discards the episode")
+    gesture_pinch_m: float = _f(0.025, lo=0.005, hi=0.1,
+                                doc="thumb-little tip distance that counts as the engage pinch")
+    gesture_hold_ms: float = _f(500.0, lo=50.0, hi=5000.0,
+                                doc="engage pinch held this long toggles engagement")
+    workspace_half_extent_m: float = _f(
+        0.6, lo=0.05, hi=5.0, doc="wrist targets are clipped to this box around the home pose"
+    )
+    workspace_min_z_m: float = _f(0.0, lo=-5.0, hi=5.0, doc="wrist targets stay above this z")
 
 
 @dataclass(frozen=True)
 class GateConfig:
-    """The paper's four-layer jitter/jump gate plus the extra position-jump layer."""
+    """The paper's four-layer jitter/jump gate plus the extra position-jump layer.
 
-    delta1_m: float = _f(0.001, lo=0.0, hi=0.05, doc="layer 1: raw displacement deadband")
+    Defaults are RealMirror's shipped values where it has one (1 mm deadband, 0.10 m position
+    jump, 30 deg IK joint jump, 1e-3 rad IK output deadband); see docs/gate.md.
+    """
+
+    delta1_m: float = _f(0.001, lo=0.0, hi=0.05, doc="layer 1: raw end-effector deadband")
+    delta1_rad: float = _f(
+        0.01, lo=0.0, hi=0.5, doc="layer 1: raw orientation / hand-angle deadband"
+    )
     delta2_m: float = _f(0.001, lo=0.0, hi=0.05, doc="layer 2: IK-side target deadband")
+    delta2_rad: float = _f(0.01, lo=0.0, hi=0.5, doc="layer 2: IK-side target rotation deadband")
+    ik_deadband_rad: float = _f(
+        1e-3, lo=0.0, hi=0.5, doc="layer 2: IK output deadband, L2 norm of the joint step"
+    )
     epsilon1_rad: float = _f(
         0.5236, lo=0.01, hi=math.pi, doc="layer 3: max raw joint-angle jump per frame"
     )
@@ -130,9 +173,12 @@ class GateConfig:
     recovery_speed_m_s: float = _f(
         0.25, lo=0.01, hi=5.0, doc="speed of the ramp towards a re-accepted relocation"
     )
+    recovery_speed_rad_s: float = _f(
+        1.5, lo=0.05, hi=20.0, doc="angular / joint speed of the recovery ramps"
+    )
     smoothing: str = _f("kalman", choices=("none", "kalman"), doc="smoother after layer 1")
-    kalman_process_noise: float = _f(
-        1.0, lo=1e-6, hi=1e6, doc="constant-velocity model acceleration noise, m/s^2"
+    kalman_accel_noise_m_s2: float = _f(
+        1.0, lo=1e-6, hi=1e6, doc="constant-velocity model acceleration noise (1 sigma)"
     )
     kalman_measurement_noise_m: float = _f(
         0.001, lo=1e-6, hi=1.0, doc="expected input position noise (1 sigma)"
@@ -153,6 +199,10 @@ class IkConfig:
     tolerance_m: float = _f(1e-4, lo=1e-7, hi=0.1, doc="converged below this position error")
     tolerance_rad: float = _f(1e-3, lo=1e-7, hi=1.0, doc="converged below this rotation error")
     restarts: int = _f(4, lo=0, hi=64, doc="multi-start seeds tried when the warm start fails")
+    restart_budget_iterations: int = _f(
+        60, lo=0, hi=10000, doc="iterations per arm per tick spent on restart seeds"
+    )
+    max_step_rad: float = _f(0.5, lo=0.01, hi=3.2, doc="largest joint change per iteration")
 
 
 @dataclass(frozen=True)
@@ -166,6 +216,24 @@ class RetargetConfig:
     hand_scale: float = _f(
         0.0, lo=0.0, hi=5.0, doc="robot/human hand size ratio; 0 = calibrate from an open hand"
     )
+    pair_weight: float = _f(
+        1.0, lo=0.0, hi=100.0, doc="weight of thumb-index/middle vectors vs wrist-tip vectors"
+    )
+    pinch_weight: float = _f(
+        10.0, lo=0.0, hi=1000.0, doc="weight of the pinch prior (robot thumb-index together)"
+    )
+    damping: float = _f(
+        1e-4, lo=1e-9, hi=1.0, doc="initial Levenberg-Marquardt damping, m^2/rad^2"
+    )
+    step_tol_rad: float = _f(
+        1e-4, lo=1e-9, hi=0.1, doc="the optimiser stops when no joint step exceeds this"
+    )
+    gripper_closed_pinch_m: float = _f(
+        0.015, lo=0.0, hi=0.2, doc="human thumb-index tip distance mapped to a closed gripper"
+    )
+    gripper_open_pinch_m: float = _f(
+        0.08, lo=0.005, hi=0.3, doc="human thumb-index tip distance mapped to a fully open gripper"
+    )
 
 
 @dataclass(frozen=True)
@@ -175,6 +243,7 @@ class SimConfig:
     decimate_meshes: bool = _f(True, doc="simplify meshes (cached per user) for faster loads")
     decimate_faces: int = _f(2000, lo=100, hi=1_000_000, doc="target faces per mesh")
     arm_self_collision: bool = _f(False, doc="arms collide with the torso")
+    mesh_cache_dir: str = _f("", doc="decimated-mesh cache directory ('' = per-user cache)")
 
 
 @dataclass(frozen=True)
@@ -188,6 +257,13 @@ class RecordConfig:
     camera_width: int = _f(320, lo=16, hi=3840, doc="camera image width, px")
     camera_height: int = _f(240, lo=16, hi=2160, doc="camera image height, px")
     jpeg_quality: int = _f(85, lo=1, hi=100, doc="JPEG quality")
+    chunk_max_age_s: float = _f(
+        0.5,
+        lo=0.01,
+        hi=10.0,
+        doc="an open chunk older than this is closed and flushed (bounds the loss on a crash)",
+    )
+    compression: str = _f("zstd", choices=("zstd", "lz4", "none"), doc="chunk compression")
 
 
 @dataclass(frozen=True)
