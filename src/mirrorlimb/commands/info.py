@@ -1,0 +1,69 @@
+"""``mirrorlimb info FILE``: summarise a recorded episode (also one cut short by a crash)."""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+from typing import Any
+
+from mirrorlimb.record import summarize
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+def _when(ns: str | None) -> str:
+    if not ns:
+        return "?"
+    try:
+        return dt.datetime.fromtimestamp(int(ns) / 1e9, tz=dt.UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
+    except (ValueError, OverflowError, OSError):
+        return "?"
+
+
+def format_summary(s: dict[str, Any]) -> str:
+    """The human-readable text of a :func:`mirrorlimb.record.summarize` result."""
+    meta = s["metadata"]
+    state = "complete" if s["complete"] else f"TRUNCATED ({s['truncation'] or 'no footer'})"
+    lines = [
+        f"file      {s['file']}",
+        f"state     {state}",
+        f"robot     {meta.get('robot', '?')}   version {meta.get('version', '?')}   "
+        f"started {_when(meta.get('start_time_ns'))}",
+        f"duration  {s['duration_s']:.3f} s   messages {s['messages']}   "
+        f"size {s['size_bytes'] / 1e6:.2f} MB",
+        "",
+        f"{'topic':<24}{'count':>9}{'rate_hz':>10}{'kB':>10}",
+    ]
+    for topic, st in s["topics"].items():
+        lines.append(f"{topic:<24}{st['count']:>9}{st['rate_hz']:>10.1f}{st['bytes'] / 1e3:>10.1f}")
+    gate = s["gate"]
+    lines.append("")
+    if gate["frames"]:
+        lines.append(
+            f"gate      {gate['frames']} decisions, {gate['accepted']} accepted, "
+            f"{gate['rejected']} rejected"
+        )
+        for layer, n in gate["rejected_by_layer"].items():
+            lines.append(f"  {layer:<22}{n:>9} failed ({100.0 * n / gate['frames']:.1f} %)")
+    else:
+        lines.append("gate      no /gate messages")
+    lines.append("")
+    if s["latency_ms"]:
+        lines.append(f"{'latency (ms)':<32}{'n':>8}{'p50':>9}{'p99':>9}{'max':>9}")
+        for name, p in s["latency_ms"].items():
+            lines.append(f"{name:<32}{p['n']:>8}{p['p50']:>9.3f}{p['p99']:>9.3f}{p['max']:>9.3f}")
+    else:
+        lines.append("latency   no /ik solve times or /metrics *_ms values")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    summary = summarize(args.file)
+    if getattr(args, "json", False):
+        print(json.dumps(summary, indent=2))
+    else:
+        print(format_summary(summary))
+    return 0

@@ -1,0 +1,338 @@
+"""JSON Schemas of the episode topics, and builders for the Foxglove-shaped messages.
+
+Every channel in an episode has a schema (encoding ``jsonschema``) and JSON messages. Three
+topics use Foxglove's schema names and field layouts so an episode opens in Foxglove with the
+robot's frames, the wrist targets and the cameras:
+
+- ``/tf``: ``foxglove.FrameTransforms``
+- ``/target/left``, ``/target/right``: ``foxglove.PoseInFrame``
+- ``/camera/<name>``: ``foxglove.CompressedImage`` (``data`` is base64 in JSON encoding)
+
+The other topics use ``mirrorlimb.*`` schemas defined here. Those schemas name the fields that
+``mirrorlimb info`` and replay rely on and allow extra fields, so a stage can add diagnostics
+without a schema change. Times inside messages are ``{sec, nsec}`` derived from the message's
+log time in ns; positions are metres, quaternions ``{x, y, z, w}``.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from typing import Any, Final
+
+JsonSchema = dict[str, Any]
+
+_NUM: Final[JsonSchema] = {"type": "number"}
+_INT: Final[JsonSchema] = {"type": "integer"}
+_STR: Final[JsonSchema] = {"type": "string"}
+_NUMS: Final[JsonSchema] = {"type": "array", "items": _NUM}
+
+TIME: Final[JsonSchema] = {
+    "type": "object",
+    "title": "time",
+    "properties": {
+        "sec": {"type": "integer", "minimum": 0},
+        "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999},
+    },
+    "required": ["sec", "nsec"],
+}
+VECTOR3: Final[JsonSchema] = {
+    "type": "object",
+    "title": "foxglove.Vector3",
+    "properties": {"x": _NUM, "y": _NUM, "z": _NUM},
+    "required": ["x", "y", "z"],
+}
+QUATERNION: Final[JsonSchema] = {
+    "type": "object",
+    "title": "foxglove.Quaternion",
+    "properties": {"x": _NUM, "y": _NUM, "z": _NUM, "w": _NUM},
+    "required": ["x", "y", "z", "w"],
+}
+POSE: Final[JsonSchema] = {
+    "type": "object",
+    "title": "foxglove.Pose",
+    "properties": {"position": VECTOR3, "orientation": QUATERNION},
+    "required": ["position", "orientation"],
+}
+FRAME_TRANSFORM: Final[JsonSchema] = {
+    "type": "object",
+    "title": "foxglove.FrameTransform",
+    "properties": {
+        "timestamp": TIME,
+        "parent_frame_id": _STR,
+        "child_frame_id": _STR,
+        "translation": VECTOR3,
+        "rotation": QUATERNION,
+    },
+    "required": ["timestamp", "parent_frame_id", "child_frame_id", "translation", "rotation"],
+}
+FRAME_TRANSFORMS: Final[JsonSchema] = {
+    "type": "object",
+    "title": "foxglove.FrameTransforms",
+    "properties": {"transforms": {"type": "array", "items": FRAME_TRANSFORM}},
+    "required": ["transforms"],
+}
+POSE_IN_FRAME: Final[JsonSchema] = {
+    "type": "object",
+    "title": "foxglove.PoseInFrame",
+    "properties": {"timestamp": TIME, "frame_id": _STR, "pose": POSE},
+    "required": ["timestamp", "frame_id", "pose"],
+}
+COMPRESSED_IMAGE: Final[JsonSchema] = {
+    "type": "object",
+    "title": "foxglove.CompressedImage",
+    "properties": {
+        "timestamp": TIME,
+        "frame_id": _STR,
+        "data": {"type": "string", "contentEncoding": "base64"},
+        "format": {"type": "string", "enum": ["jpeg", "png", "webp", "avif"]},
+    },
+    "required": ["timestamp", "frame_id", "data", "format"],
+}
+
+RAW_INPUT: Final[JsonSchema] = {
+    "type": "object",
+    "title": "mirrorlimb.RawInput",
+    "description": "A wire payload as received (what replay re-injects).",
+    "properties": {
+        "source": {"type": "string", "description": "socketio:controller-data | ... | udp"},
+        "recv_ns": {"type": "integer", "description": "receive time, ns (daemon clock)"},
+        "encoding": {"type": "string", "enum": ["json", "base64"]},
+        "payload": {"type": "string", "description": "text as received, or base64 bytes"},
+    },
+    "required": ["source", "recv_ns", "encoding", "payload"],
+    "additionalProperties": False,
+}
+_PAPER_POSE: Final[JsonSchema] = {
+    "type": "object",
+    "properties": {
+        "position": {"type": "array", "items": _NUM, "minItems": 3, "maxItems": 3},
+        "orientation": {"type": "array", "items": _NUM, "minItems": 4, "maxItems": 4},
+    },
+    "required": ["position", "orientation"],
+}
+HANDLE_FRAME: Final[JsonSchema] = {
+    "type": "object",
+    "title": "mirrorlimb.HandleFrame",
+    "description": "Controllers, paper Table 2 + seq, robot frame (m, quaternion xyzw).",
+    "properties": {
+        "timestamp": _INT,
+        "seq": _INT,
+        "data": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "properties": {
+                    "id": _STR,
+                    "handedness": {"type": "string", "enum": ["left", "right"]},
+                    "profiles": {"type": "array", "items": _STR},
+                    "buttons": {
+                        "type": "array",
+                        "items": {
+                            "type": "object",
+                            "properties": {
+                                "pressed": {"type": "boolean"},
+                                "touched": {"type": "boolean"},
+                                "value": _NUM,
+                            },
+                            "required": ["pressed", "touched", "value"],
+                        },
+                    },
+                    "axes": _NUMS,
+                    "pose": _PAPER_POSE,
+                    "targetRayPose": {"anyOf": [_PAPER_POSE, {"type": "null"}]},
+                },
+                "required": ["id", "handedness", "buttons", "axes", "pose"],
+            },
+        },
+    },
+    "required": ["timestamp", "seq", "data"],
+}
+HAND_FRAME: Final[JsonSchema] = {
+    "type": "object",
+    "title": "mirrorlimb.HandFrame",
+    "description": "Tracked hands, paper Table 1 + seq, 26 OpenXR joints, robot frame.",
+    "properties": {
+        "timestamp": _INT,
+        "seq": _INT,
+        "data": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "properties": {
+                    "id": _STR,
+                    "handedness": {"type": "string", "enum": ["left", "right"]},
+                    "pose": _PAPER_POSE,
+                    "joints": {
+                        "type": "array",
+                        "minItems": 26,
+                        "maxItems": 26,
+                        "items": {
+                            "type": "object",
+                            "properties": {
+                                "name": _STR,
+                                "position": _PAPER_POSE["properties"]["position"],
+                                "orientation": _PAPER_POSE["properties"]["orientation"],
+                            },
+                            "required": ["name", "position", "orientation"],
+                        },
+                    },
+                },
+                "required": ["id", "handedness", "pose", "joints"],
+            },
+        },
+    },
+    "required": ["timestamp", "seq", "data"],
+}
+GATE: Final[JsonSchema] = {
+    "type": "object",
+    "title": "mirrorlimb.GateDecision",
+    "description": "One arm's gate decision for one tick, with every layer's value.",
+    "properties": {
+        "arm": {"type": "string", "enum": ["left", "right"]},
+        "accepted": {"type": "boolean", "description": "E_t: all layers passed"},
+        "layers": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "properties": {
+                    "name": _STR,
+                    "passed": {"type": "boolean"},
+                    "value": {"type": ["number", "null"]},
+                    "threshold": {"type": ["number", "null"]},
+                },
+                "required": ["name", "passed"],
+            },
+        },
+    },
+    "required": ["arm", "accepted", "layers"],
+}
+IK: Final[JsonSchema] = {
+    "type": "object",
+    "title": "mirrorlimb.IkSolution",
+    "description": "One arm's IK solve: joint solution (rad), residual, iterations, solve time.",
+    "properties": {
+        "arm": _STR,
+        "q": _NUMS,
+        "residual": _NUM,
+        "iterations": {"type": "integer", "minimum": 0},
+        "solve_time_ms": {"type": "number", "minimum": 0},
+        "converged": {"type": "boolean"},
+    },
+    "required": ["arm", "q", "iterations", "solve_time_ms"],
+}
+JOINTS: Final[JsonSchema] = {
+    "type": "object",
+    "title": "mirrorlimb.JointState",
+    "description": "Joint positions (rad or m) and velocities; names once or in metadata.",
+    "properties": {
+        "names": {"type": "array", "items": _STR},
+        "position": _NUMS,
+        "velocity": _NUMS,
+    },
+    "required": ["position"],
+}
+METRICS: Final[JsonSchema] = {
+    "type": "object",
+    "title": "mirrorlimb.Metrics",
+    "description": "Per-tick metrics; every *_ms number is summarised by `mirrorlimb info`.",
+    "properties": {
+        "tick_duration_ms": _NUM,
+        "input_age_ms": _NUM,
+        "input_to_command_ms": _NUM,
+    },
+    "additionalProperties": {"type": ["number", "integer", "boolean", "string", "null"]},
+}
+
+#: Fixed topics -> schema; ``/camera/<name>`` uses COMPRESSED_IMAGE.
+TOPIC_SCHEMAS: Final[Mapping[str, JsonSchema]] = {
+    "/input/raw": RAW_INPUT,
+    "/input/handle": HANDLE_FRAME,
+    "/input/hand": HAND_FRAME,
+    "/gate": GATE,
+    "/target/left": POSE_IN_FRAME,
+    "/target/right": POSE_IN_FRAME,
+    "/ik": IK,
+    "/command/joints": JOINTS,
+    "/state/joints": JOINTS,
+    "/tf": FRAME_TRANSFORMS,
+    "/metrics": METRICS,
+}
+CAMERA_PREFIX: Final = "/camera/"
+
+
+def schema_for(topic: str) -> JsonSchema | None:
+    """The JSON Schema of ``topic``, or None if it is not an episode topic."""
+    schema = TOPIC_SCHEMAS.get(topic)
+    if schema is None and topic.startswith(CAMERA_PREFIX) and len(topic) > len(CAMERA_PREFIX):
+        return COMPRESSED_IMAGE
+    return schema
+
+
+def schema_name(schema: JsonSchema) -> str:
+    return str(schema["title"])
+
+
+def schema_bytes(schema: JsonSchema) -> bytes:
+    """The schema as the bytes stored in the MCAP Schema record (with ``$schema``)."""
+    doc = {"$schema": "https://json-schema.org/draft/2020-12/schema", **schema}
+    return json.dumps(doc, separators=(",", ":"), sort_keys=True).encode()
+
+
+# ---------------------------------------------------------------------------------------------
+# message builders (plain dicts, cheap; safe to call on the control thread)
+
+
+def stamp(t_ns: int) -> dict[str, int]:
+    """Foxglove ``time`` from a time in ns."""
+    sec, nsec = divmod(int(t_ns), 1_000_000_000)
+    return {"sec": sec, "nsec": nsec}
+
+
+def _vec(p: Sequence[float]) -> dict[str, float]:
+    return {"x": float(p[0]), "y": float(p[1]), "z": float(p[2])}
+
+
+def _quat(q_xyzw: Sequence[float]) -> dict[str, float]:
+    return {
+        "x": float(q_xyzw[0]),
+        "y": float(q_xyzw[1]),
+        "z": float(q_xyzw[2]),
+        "w": float(q_xyzw[3]),
+    }
+
+
+def pose_in_frame(
+    t_ns: int, frame_id: str, pos_m: Sequence[float], quat_xyzw: Sequence[float]
+) -> dict[str, Any]:
+    """``foxglove.PoseInFrame``: pose (m, quaternion xyzw) of something in ``frame_id``."""
+    return {
+        "timestamp": stamp(t_ns),
+        "frame_id": frame_id,
+        "pose": {"position": _vec(pos_m), "orientation": _quat(quat_xyzw)},
+    }
+
+
+def frame_transform(
+    t_ns: int,
+    parent_frame_id: str,
+    child_frame_id: str,
+    pos_m: Sequence[float],
+    quat_xyzw: Sequence[float],
+) -> dict[str, Any]:
+    """``foxglove.FrameTransform``: pose of ``child`` in ``parent`` (T_parent_child)."""
+    return {
+        "timestamp": stamp(t_ns),
+        "parent_frame_id": parent_frame_id,
+        "child_frame_id": child_frame_id,
+        "translation": _vec(pos_m),
+        "rotation": _quat(quat_xyzw),
+    }
+
+
+def frame_transforms(
+    t_ns: int,
+    transforms: Sequence[tuple[str, str, Sequence[float], Sequence[float]]],
+) -> dict[str, Any]:
+    """``foxglove.FrameTransforms`` from ``(parent, child, pos_m (3,), quat_xyzw (4,))`` rows."""
+    return {"transforms": [frame_transform(t_ns, *row) for row in transforms]}
