@@ -1,0 +1,598 @@
+"""The headset page's server: HTTPS static files, Socket.IO input, and the HTTP API.
+
+One aiohttp application on one TLS port serves
+
+- the page (``webxr_client/``) at ``/`` and the npm packages it imports under ``/vendor/``
+  (``/vendor/socket.io-client/`` = socket.io-client's ``dist/``, ``/vendor/iwer/`` = iwer's
+  ``build/``), straight from ``webxr_client/node_modules``; the page itself needs no token;
+- Socket.IO (python-socketio, Engine.IO pings every ``ping_interval_s``): events
+  ``controller-data`` (paper Table 2 + ``seq``) and ``hand-data`` (Table 1 + ``seq``), each a
+  JSON object or a string holding one, in WebXR ``local-floor`` coordinates;
+- the HTTP API: ``GET /api/status``, ``POST /api/record/{start,stop,discard}``,
+  ``POST /api/engage``, ``GET /api/latest/{handle,hand}``.
+
+Every Socket.IO connection and API call carries the daemon's token (``auth={"token": T}``;
+``Authorization: Bearer T`` or ``?token=T``), compared in constant time. Browser origins other
+than the server's own (``https://<certificate name or address>:<port>``) are refused.
+
+Input path, per message: raw payload to :meth:`InputHub.raw`; then the checks, each failure
+counted in the stream's :class:`StreamStats` under its reason and dropped: ``not_controller``
+(only one client controls at a time, the others observe), ``rate_limited`` (per client and
+event, a token bucket at ``max_rate_hz``), ``too_large`` (``max_message_bytes``), the decoder's
+reasons (:mod:`mirrorlimb.schema`), ``stale`` (sequence number not increasing). Accepted frames
+are converted to the robot frame and put per side into the hub's latest slots. Nothing raised
+by bad input leaves a handler.
+
+The newest frames are also written as ``latest_handle.json`` / ``latest_hand.json`` (robot
+frame, paper schema) by a background task at most ``latest_file_hz`` times per second, in a
+worker thread, so file I/O never delays input handling.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import hmac
+import ipaddress
+import json
+import logging
+import time
+from collections.abc import Awaitable, Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import socketio
+from aiohttp import web
+
+from mirrorlimb import frames, schema
+from mirrorlimb.config import ServerConfig
+from mirrorlimb.errors import MirrorlimbError, ProtocolError
+from mirrorlimb.transport import tls
+from mirrorlimb.transport.streams import (
+    NS_PER_S,
+    SIDES,
+    InputHub,
+    LatestSlot,
+    RateLimitedLog,
+    Sample,
+    write_json_atomic,
+)
+
+log = logging.getLogger(__name__)
+
+#: Where the page lives in a source checkout (``webxr_client/`` beside ``src/``).
+CLIENT_DIR = Path(__file__).resolve().parents[3] / "webxr_client"
+#: URL prefix -> directory inside ``node_modules`` (only built browser bundles are exposed).
+VENDOR_DIRS: dict[str, str] = {
+    "socket.io-client": "socket.io-client/dist",
+    "iwer": "iwer/build",
+}
+EVENT_HANDLE = "controller-data"
+EVENT_HAND = "hand-data"
+SOURCE_HANDLE = "socketio:controller-data"
+SOURCE_HAND = "socketio:hand-data"
+STREAM_HANDLE = "webxr_handle"
+STREAM_HAND = "webxr_hand"
+RECORD_ACTIONS = ("start", "stop", "discard")
+#: Token-bucket depth in seconds of ``max_rate_hz``: absorbs frame-time jitter, not floods.
+RATE_BURST_S = 0.25
+#: Engine.IO / Socket.IO packet framing around a payload (event name, brackets, prefixes).
+ENGINEIO_OVERHEAD_BYTES = 1024
+
+StatusFn = Callable[[], Mapping[str, Any]]
+RecordFn = Callable[[str], Mapping[str, Any]]
+EngageFn = Callable[[str, bool], Mapping[str, Any]]
+
+
+@dataclass(slots=True)
+class _Bucket:
+    tokens: float
+    last_ns: int
+
+
+class _Client:
+    """Per-connection state: role, rate buckets and the last accepted sequence numbers."""
+
+    __slots__ = ("buckets", "connected_ns", "last_seq", "sid")
+
+    def __init__(self, sid: str, now_ns: int, burst: float) -> None:
+        self.sid = sid
+        self.connected_ns = now_ns
+        self.buckets = {
+            EVENT_HANDLE: _Bucket(burst, now_ns),
+            EVENT_HAND: _Bucket(burst, now_ns),
+        }
+        self.last_seq: dict[str, int] = {}
+
+
+def _format_host(host: str) -> str:
+    try:
+        if ipaddress.ip_address(host).version == 6:
+            return f"[{host}]"
+    except ValueError:
+        pass
+    return host
+
+
+def _bearer(request: web.Request) -> str:
+    header = request.headers.get("Authorization", "")
+    if header.startswith("Bearer "):
+        return header[len("Bearer ") :].strip()
+    return request.query.get("token", "")
+
+
+class WebServer:
+    """HTTPS + Socket.IO server for the headset page and the HTTP API.
+
+    ``status``, ``on_record`` and ``on_engage`` are the daemon's callbacks (run on the event
+    loop; keep them quick); an API route whose callback is ``None`` answers 503. ``clock_ns``
+    is the monotonic clock used for receive times, rates and the rate cap.
+    """
+
+    def __init__(
+        self,
+        cfg: ServerConfig,
+        hub: InputHub,
+        *,
+        token: str,
+        cert_file: str | Path,
+        key_file: str | Path,
+        status: StatusFn | None = None,
+        on_record: RecordFn | None = None,
+        on_engage: EngageFn | None = None,
+        clock_ns: Callable[[], int] = time.monotonic_ns,
+        client_dir: str | Path | None = None,
+        latest_dir: str | Path | None = None,
+    ) -> None:
+        if not token:
+            raise MirrorlimbError("the web server needs a non-empty token")
+        self.cfg = cfg
+        self.hub = hub
+        self._token = token.encode()
+        self._cert = tls.load_certificate(cert_file, key_file)
+        self._ssl = tls.ssl_context(cert_file, key_file)
+        self._status = status
+        self._on_record = on_record
+        self._on_engage = on_engage
+        self._clock_ns = clock_ns
+        self.client_dir = Path(client_dir) if client_dir is not None else CLIENT_DIR
+        if latest_dir is not None:
+            self.latest_dir = Path(latest_dir)
+        elif cfg.latest_dir:
+            self.latest_dir = Path(cfg.latest_dir)
+        else:
+            self.latest_dir = tls.data_dir() / "latest"
+        self.port = 0
+        self._origins: frozenset[str] = frozenset()
+        self._burst = max(2.0, cfg.max_rate_hz * RATE_BURST_S)
+        self._clients: dict[str, _Client] = {}
+        self._controller: str | None = None
+        self._rejected: dict[str, int] = {}
+        self._rlog = RateLimitedLog(log)
+        self._runner: web.AppRunner | None = None
+        self._latest_task: asyncio.Task[None] | None = None
+        self._closed = False
+        # Last sender timestamp (Unix ms) per stream, for the latest-frame documents.
+        self._last_timestamp_ms = {STREAM_HANDLE: 0, STREAM_HAND: 0}
+
+        self.sio = socketio.AsyncServer(
+            async_mode="aiohttp",
+            cors_allowed_origins=self._origin_allowed,
+            # Above this Engine.IO closes the connection; between max_message_bytes and this,
+            # a message is dropped and counted as too_large, the client stays connected.
+            max_http_buffer_size=2 * cfg.max_message_bytes + ENGINEIO_OVERHEAD_BYTES,
+            ping_interval=cfg.ping_interval_s,
+            ping_timeout=cfg.ping_timeout_s,
+            logger=False,
+            engineio_logger=False,
+        )
+        self.sio.on("connect", self._sio_connect)
+        self.sio.on("disconnect", self._sio_disconnect)
+        self.sio.on(EVENT_HANDLE, self._sio_handle)
+        self.sio.on(EVENT_HAND, self._sio_hand)
+        self.app = web.Application(
+            middlewares=[self._api_guard], client_max_size=cfg.max_message_bytes
+        )
+        self.sio.attach(self.app)
+        self._add_routes()
+
+    # ------------------------------------------------------------------ lifecycle
+
+    async def start(self) -> None:
+        """Bind and serve; afterwards :attr:`port` is the bound port."""
+        if self._runner is not None:
+            return
+        runner = web.AppRunner(self.app, access_log=None, handle_signals=False)
+        await runner.setup()
+        site = web.TCPSite(
+            runner, self.cfg.host, self.cfg.port, ssl_context=self._ssl, reuse_address=True
+        )
+        try:
+            await site.start()
+        except OSError as exc:
+            await runner.cleanup()
+            raise MirrorlimbError(
+                f"cannot listen on {self.cfg.host}:{self.cfg.port}: {exc} "
+                "(another mirrorlimb running? choose another --port)"
+            ) from None
+        self._runner = runner
+        server = site._server
+        sockets = getattr(server, "sockets", None) or []
+        self.port = int(sockets[0].getsockname()[1]) if sockets else self.cfg.port
+        hosts = set(self._cert.sans) | {"localhost", "127.0.0.1", "::1"}
+        self._origins = frozenset(f"https://{_format_host(h)}:{self.port}" for h in hosts)
+        if self.cfg.latest_file_hz > 0:
+            self._latest_task = asyncio.create_task(self._latest_writer(), name="latest-files")
+
+    async def close(self) -> None:
+        """Stop serving (idempotent): disconnect clients, stop the file writer, unbind."""
+        if self._closed:
+            return
+        self._closed = True
+        task, self._latest_task = self._latest_task, None
+        if task is not None:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        runner, self._runner = self._runner, None
+        if runner is not None:
+            for sid in list(self._clients):
+                with contextlib.suppress(Exception):
+                    await self.sio.disconnect(sid)
+            await runner.cleanup()
+
+    def url(self, host: str) -> str:
+        """The address to open on the headset, token included: ``https://HOST:PORT/?token=T``."""
+        return f"https://{_format_host(host)}:{self.port}/?token={self._token.decode()}"
+
+    @property
+    def certificate(self) -> tls.CertInfo:
+        return self._cert
+
+    @property
+    def controller_sid(self) -> str | None:
+        return self._controller
+
+    # ------------------------------------------------------------------ auth
+
+    def _token_ok(self, given: object) -> bool:
+        if not isinstance(given, str) or not given:
+            return False
+        return hmac.compare_digest(given.encode(), self._token)
+
+    def _origin_allowed(self, origin: str | None, environ: Any = None) -> bool:
+        return origin is None or origin in self._origins
+
+    def _reject(self, reason: str) -> None:
+        self._rejected[reason] = self._rejected.get(reason, 0) + 1
+
+    @web.middleware
+    async def _api_guard(
+        self, request: web.Request, handler: Callable[[web.Request], Awaitable[web.StreamResponse]]
+    ) -> web.StreamResponse:
+        if request.path.startswith("/api/"):
+            origin = request.headers.get("Origin")
+            if origin is not None and origin not in self._origins:
+                self._reject("api_bad_origin")
+                return web.json_response({"error": "cross-origin request refused"}, status=403)
+            if not self._token_ok(_bearer(request)):
+                self._reject("api_bad_token")
+                return web.json_response(
+                    {"error": "missing or wrong token (Authorization: Bearer T or ?token=T)"},
+                    status=401,
+                    headers={"WWW-Authenticate": "Bearer"},
+                )
+        response = await handler(request)
+        if request.path.startswith("/api/"):
+            response.headers["Cache-Control"] = "no-store"
+        return response
+
+    # ------------------------------------------------------------------ routes
+
+    def _add_routes(self) -> None:
+        r = self.app.router
+        r.add_get("/", self._index)
+        r.add_get("/index.html", self._index)
+        r.add_get("/api/status", self._api_status)
+        r.add_post("/api/record/{action}", self._api_record)
+        r.add_post("/api/engage", self._api_engage)
+        r.add_get("/api/latest/handle", self._api_latest_handle)
+        r.add_get("/api/latest/hand", self._api_latest_hand)
+        modules = self.client_dir / "js"
+        if modules.is_dir():
+            r.add_static("/js/", modules, follow_symlinks=False)
+        node_modules = self.client_dir / "node_modules"
+        for prefix, sub in VENDOR_DIRS.items():
+            path = node_modules / sub
+            if path.is_dir():
+                r.add_static(f"/vendor/{prefix}/", path, follow_symlinks=False)
+
+    async def _index(self, request: web.Request) -> web.StreamResponse:
+        page = self.client_dir / "index.html"
+        if not page.is_file():
+            return web.Response(status=404, text="page not installed")
+        return web.FileResponse(page, headers={"Cache-Control": "no-cache"})
+
+    def web_snapshot(self, now_ns: int) -> dict[str, Any]:
+        """This server's own counters: clients, controller, refusals, per-stream counts."""
+        return {
+            "port": self.port,
+            "clients": len(self._clients),
+            "controller": self._controller is not None,
+            "rejected": dict(self._rejected),
+            "streams": {
+                name: self.hub.stats[name].snapshot(now_ns) for name in (STREAM_HANDLE, STREAM_HAND)
+            },
+        }
+
+    async def _api_status(self, request: web.Request) -> web.StreamResponse:
+        now_ns = self._clock_ns()
+        body: dict[str, Any] = {}
+        if self._status is not None:
+            try:
+                body.update(self._status())
+            except Exception:
+                log.exception("status callback failed")
+                body["status_error"] = "the daemon's status callback failed"
+        body.setdefault("streams", self.hub.snapshot(now_ns))
+        body["web"] = self.web_snapshot(now_ns)
+        return web.json_response(body, dumps=_dumps)
+
+    async def _read_json(self, request: web.Request) -> Any:
+        if not request.can_read_body:
+            return {}
+        text = await request.text()
+        if not text.strip():
+            return {}
+        return schema.parse_json(text, self.cfg.max_message_bytes)
+
+    def _call(self, fn: Callable[[], Mapping[str, Any]]) -> web.Response:
+        try:
+            result = dict(fn())
+        except MirrorlimbError as exc:
+            return web.json_response({"ok": False, "error": str(exc)}, status=409)
+        except Exception:
+            log.exception("API callback failed")
+            return web.json_response({"ok": False, "error": "internal error"}, status=500)
+        result.setdefault("ok", True)
+        return web.json_response(result, dumps=_dumps)
+
+    async def _api_record(self, request: web.Request) -> web.StreamResponse:
+        action = request.match_info["action"]
+        if action not in RECORD_ACTIONS:
+            return web.json_response(
+                {"error": f"unknown action {action!r:.20}; valid: start, stop, discard"},
+                status=404,
+            )
+        callback = self._on_record
+        if callback is None:
+            return web.json_response({"error": "recording not available"}, status=503)
+        return self._call(lambda: callback(action))
+
+    async def _api_engage(self, request: web.Request) -> web.StreamResponse:
+        try:
+            body = await self._read_json(request)
+        except ProtocolError as exc:
+            return web.json_response({"error": str(exc)}, status=400)
+        arm = body.get("arm") if isinstance(body, dict) else None
+        engaged = body.get("engaged") if isinstance(body, dict) else None
+        if arm not in SIDES or not isinstance(engaged, bool):
+            return web.json_response(
+                {"error": 'expected {"arm": "left"|"right", "engaged": true|false}'}, status=400
+            )
+        callback = self._on_engage
+        if callback is None:
+            return web.json_response({"error": "engage not available"}, status=503)
+        return self._call(lambda: callback(str(arm), bool(engaged)))
+
+    async def _api_latest_handle(self, request: web.Request) -> web.StreamResponse:
+        doc = self.latest_handle_document()
+        if doc is None:
+            return web.json_response({"error": "no controller frame yet"}, status=404)
+        return web.json_response(doc, dumps=_dumps)
+
+    async def _api_latest_hand(self, request: web.Request) -> web.StreamResponse:
+        doc = self.latest_hand_document()
+        if doc is None:
+            return web.json_response({"error": "no hand frame yet"}, status=404)
+        return web.json_response(doc, dumps=_dumps)
+
+    # ------------------------------------------------------------------ latest frames
+
+    def _latest_samples(self, slots: Mapping[str, LatestSlot[Any]]) -> list[Sample[Any]]:
+        return [s for s in (slots[side].get() for side in SIDES) if s is not None]
+
+    def latest_handle_document(self) -> dict[str, Any] | None:
+        """The newest controller of each side as one paper Table 2 frame (robot frame)."""
+        samples = self._latest_samples(self.hub.handle)
+        if not samples:
+            return None
+        frame = schema.HandleFrame(
+            timestamp=self._last_timestamp_ms[STREAM_HANDLE],
+            data=tuple(s.frame for s in samples),
+            seq=max(s.seq for s in samples),
+        )
+        return schema.encode_handle_frame(frame, decimals=4)
+
+    def latest_hand_document(self) -> dict[str, Any] | None:
+        """The newest hand of each side as one paper Table 1 frame (robot frame, 26 joints)."""
+        samples = self._latest_samples(self.hub.hand)
+        if not samples:
+            return None
+        frame = schema.HandFrame(
+            timestamp=self._last_timestamp_ms[STREAM_HAND],
+            data=tuple(s.frame for s in samples),
+            seq=max(s.seq for s in samples),
+        )
+        return schema.encode_hand_frame(frame, decimals=4)
+
+    def _versions(self, slots: Mapping[str, LatestSlot[Any]]) -> tuple[int, ...]:
+        return tuple(slots[side].get_versioned()[0] for side in SIDES)
+
+    async def _latest_writer(self) -> None:
+        period_s = 1.0 / self.cfg.latest_file_hz
+        seen_handle = self._versions(self.hub.handle)
+        seen_hand = self._versions(self.hub.hand)
+        handle_path = self.latest_dir / "latest_handle.json"
+        hand_path = self.latest_dir / "latest_hand.json"
+        while True:
+            await asyncio.sleep(period_s)
+            try:
+                v = self._versions(self.hub.handle)
+                if v != seen_handle:
+                    seen_handle = v
+                    doc = self.latest_handle_document()
+                    if doc is not None:
+                        await asyncio.to_thread(write_json_atomic, handle_path, doc)
+                v = self._versions(self.hub.hand)
+                if v != seen_hand:
+                    seen_hand = v
+                    doc = self.latest_hand_document()
+                    if doc is not None:
+                        await asyncio.to_thread(write_json_atomic, hand_path, doc)
+            except OSError as exc:
+                self._rlog.warning(
+                    "latest_file", self._clock_ns(), "cannot write latest files: %s", exc
+                )
+
+    # ------------------------------------------------------------------ Socket.IO
+
+    async def _sio_connect(self, sid: str, environ: Mapping[str, Any], auth: Any = None) -> None:
+        token = auth.get("token") if isinstance(auth, dict) else None
+        if not self._token_ok(token):
+            self._reject("sio_bad_token")
+            self._rlog.warning(
+                "sio_bad_token",
+                self._clock_ns(),
+                "Socket.IO connection from %s refused: missing or wrong token",
+                environ.get("REMOTE_ADDR", "?"),
+            )
+            raise socketio.exceptions.ConnectionRefusedError("missing or wrong token")
+        origin = environ.get("HTTP_ORIGIN")
+        if origin is not None and origin not in self._origins:
+            self._reject("sio_bad_origin")
+            raise socketio.exceptions.ConnectionRefusedError("cross-origin connection refused")
+        now_ns = self._clock_ns()
+        self._clients[sid] = _Client(sid, now_ns, self._burst)
+        if self._controller is None:
+            self._controller = sid
+        # Emitting inside the connect handler is delivered after the connect packet.
+        role = "controller" if self._controller == sid else "observer"
+        await self.sio.emit("role", {"role": role}, to=sid)
+
+    async def _sio_disconnect(self, sid: str, reason: Any = None) -> None:
+        self._clients.pop(sid, None)
+        if self._controller == sid:
+            self._controller = None
+            if self._clients:
+                nxt = min(self._clients.values(), key=lambda c: c.connected_ns)
+                self._controller = nxt.sid
+                with contextlib.suppress(Exception):
+                    await self.sio.emit("role", {"role": "controller"}, to=nxt.sid)
+
+    def _admit(self, sid: str, event: str, stream: str, now_ns: int) -> _Client | None:
+        """Controller and rate checks; None (and counted) when the message is dropped."""
+        client = self._clients.get(sid)
+        stats = self.hub.stats[stream]
+        if client is None or sid != self._controller:
+            stats.dropped("not_controller")
+            return None
+        bucket = client.buckets[event]
+        rate = self.cfg.max_rate_hz
+        bucket.tokens = min(
+            self._burst, bucket.tokens + (now_ns - bucket.last_ns) * rate / NS_PER_S
+        )
+        bucket.last_ns = now_ns
+        if bucket.tokens < 1.0:
+            stats.dropped("rate_limited")
+            self._rlog.warning(
+                "rate_limited", now_ns, "%s from %s above %.0f Hz: dropped", event, sid, rate
+            )
+            return None
+        bucket.tokens -= 1.0
+        return client
+
+    def _wire(self, data: Any) -> str | bytes:
+        """The payload as received: strings as-is, decoded objects re-encoded compactly."""
+        if isinstance(data, str | bytes):
+            return data
+        try:
+            return json.dumps(data, separators=(",", ":"))
+        except (TypeError, ValueError):
+            return repr(data)[: self.cfg.max_message_bytes + 1]
+
+    def _drop(self, stream: str, reason: str, now_ns: int, sid: str, message: str) -> None:
+        self.hub.stats[stream].dropped(reason)
+        self._rlog.warning(reason, now_ns, "%s frame from %s dropped: %s", stream, sid, message)
+
+    def _check_seq(self, client: _Client, event: str, seq: int) -> bool:
+        last = client.last_seq.get(event)
+        if last is not None and seq <= last:
+            return False
+        client.last_seq[event] = seq
+        return True
+
+    async def _sio_handle(self, sid: str, data: Any = None) -> None:
+        now_ns = self._clock_ns()
+        self.handle_controller_payload(sid, data, now_ns)
+
+    async def _sio_hand(self, sid: str, data: Any = None) -> None:
+        now_ns = self._clock_ns()
+        self.handle_hand_payload(sid, data, now_ns)
+
+    def handle_controller_payload(self, sid: str, data: Any, now_ns: int) -> bool:
+        """Process one ``controller-data`` message; True when it reached the hub."""
+        try:
+            payload = self._wire(data)
+            self.hub.raw(SOURCE_HANDLE, now_ns, payload)
+            client = self._admit(sid, EVENT_HANDLE, STREAM_HANDLE, now_ns)
+            if client is None:
+                return False
+            obj = schema.parse_json(payload, self.cfg.max_message_bytes)
+            frame = schema.decode_handle_frame(obj)
+            if not self._check_seq(client, EVENT_HANDLE, frame.seq):
+                self._drop(STREAM_HANDLE, "stale", now_ns, sid, f"seq {frame.seq} not increasing")
+                return False
+            robot = frames.handle_frame_webxr_to_robot(frame)
+        except ProtocolError as exc:
+            self._drop(STREAM_HANDLE, exc.reason, now_ns, sid, str(exc))
+            return False
+        except Exception as exc:  # never let odd input escape into Socket.IO
+            self._drop(STREAM_HANDLE, "internal", now_ns, sid, repr(exc))
+            return False
+        for h in robot.data:
+            self.hub.handle[h.handedness].put(Sample(h, robot.seq, now_ns, SOURCE_HANDLE))
+        self._last_timestamp_ms[STREAM_HANDLE] = robot.timestamp
+        self.hub.stats[STREAM_HANDLE].accepted(now_ns)
+        return True
+
+    def handle_hand_payload(self, sid: str, data: Any, now_ns: int) -> bool:
+        """Process one ``hand-data`` message; True when it reached the hub."""
+        try:
+            payload = self._wire(data)
+            self.hub.raw(SOURCE_HAND, now_ns, payload)
+            client = self._admit(sid, EVENT_HAND, STREAM_HAND, now_ns)
+            if client is None:
+                return False
+            obj = schema.parse_json(payload, self.cfg.max_message_bytes)
+            frame = schema.decode_hand_frame(obj)
+            if not self._check_seq(client, EVENT_HAND, frame.seq):
+                self._drop(STREAM_HAND, "stale", now_ns, sid, f"seq {frame.seq} not increasing")
+                return False
+            robot = frames.hand_frame_webxr_to_robot(frame)
+        except ProtocolError as exc:
+            self._drop(STREAM_HAND, exc.reason, now_ns, sid, str(exc))
+            return False
+        except Exception as exc:
+            self._drop(STREAM_HAND, "internal", now_ns, sid, repr(exc))
+            return False
+        for h in robot.data:
+            self.hub.hand[h.handedness].put(Sample(h, robot.seq, now_ns, SOURCE_HAND))
+        self._last_timestamp_ms[STREAM_HAND] = robot.timestamp
+        self.hub.stats[STREAM_HAND].accepted(now_ns)
+        return True
+
+
+def _dumps(obj: Any) -> str:
+    return json.dumps(obj, separators=(",", ":"), default=str)

@@ -1,0 +1,161 @@
+// The 2D page: connection, daemon status, mode choice, "Enter XR", engage toggles.
+// Reads the token from ?token= in its own URL; ?emulate=1 installs the iwer WebXR emulator.
+import { io } from '/vendor/socket.io-client/socket.io.esm.min.js';
+import { XrStreamer } from './xr.js';
+
+const params = new URLSearchParams(location.search);
+const token = params.get('token') || '';
+const $ = (id) => document.getElementById(id);
+
+const state = { connected: false, role: null, error: null, xr: null, engaged: { left: false, right: false } };
+
+async function installEmulator() {
+  const iwer = await import('/vendor/iwer/iwer.module.js');
+  const device = new iwer.XRDevice(iwer.metaQuest3);
+  device.installRuntime({ forceInstall: true });
+  window.__xrDevice = device;
+  window.__iwer = iwer;
+}
+
+function mode() {
+  const checked = document.querySelector('input[name="mode"]:checked');
+  return checked ? checked.value : 'controllers';
+}
+
+function render() {
+  const conn = state.connected ? 'connected' : state.error ? `not connected: ${state.error}` : 'connecting…';
+  $('conn-state').textContent = conn;
+  $('conn-state').className = state.connected ? 'ok' : 'bad';
+  $('role').textContent = state.role || '-';
+  const xr = state.xr;
+  $('xr-state').textContent = xr && xr.inSession
+    ? `${xr.sessionType}, space ${xr.refSpace}${xr.visible ? '' : ', hidden (not sending)'}`
+    : 'not in XR';
+  const tracking = xr && xr.inSession ? xr.tracking : '-';
+  $('tracking').textContent = tracking === 'lost' ? 'TRACKING LOST' : tracking;
+  $('tracking').className = tracking === 'lost' ? 'bad' : '';
+  $('enter-xr').textContent = xr && xr.inSession ? 'Exit XR' : 'Enter XR';
+  for (const arm of ['left', 'right']) {
+    const b = $(`engage-${arm}`);
+    b.textContent = `${arm}: ${state.engaged[arm] ? 'engaged' : 'released'}`;
+    b.className = state.engaged[arm] ? 'on' : '';
+  }
+  document.body.dataset.connected = String(state.connected);
+  document.body.dataset.role = state.role || '';
+  document.body.dataset.inXr = String(!!(xr && xr.inSession));
+}
+
+const socket = io({
+  auth: { token },
+  transports: ['websocket'],
+  reconnection: true,
+  reconnectionDelay: 500,
+  reconnectionDelayMax: 3000,
+});
+socket.on('connect', () => { state.connected = true; state.error = null; render(); });
+socket.on('disconnect', (reason) => {
+  state.connected = false;
+  state.role = null;
+  state.error = reason;
+  render();
+  // A server-side disconnect is not retried by socket.io-client on its own.
+  if (reason === 'io server disconnect') setTimeout(() => socket.connect(), 1000);
+});
+socket.on('connect_error', (err) => {
+  state.connected = false;
+  state.error = err.message;
+  render();
+  // A refusal (bad token) is final for socket.io-client: retry slowly in case the daemon restarts.
+  if (!socket.active) setTimeout(() => socket.connect(), 3000);
+});
+socket.on('role', (msg) => { state.role = msg && msg.role; render(); });
+
+function send(event, frame) {
+  // Only fresh frames: nothing is queued while disconnected (volatile, and checked here).
+  if (!socket.connected || state.role !== 'controller') return false;
+  socket.volatile.emit(event, JSON.stringify(frame));
+  return true;
+}
+
+const streamer = new XrStreamer({ send, mode, onState: (s) => { state.xr = s; render(); } });
+window.__streamer = streamer;
+
+async function api(path, body) {
+  const init = { headers: { Authorization: `Bearer ${token}` } };
+  if (body !== undefined) {
+    init.method = 'POST';
+    init.headers['Content-Type'] = 'application/json';
+    init.body = JSON.stringify(body);
+  }
+  const r = await fetch(path, init);
+  const json = await r.json().catch(() => ({}));
+  if (!r.ok) throw new Error(json.error || `HTTP ${r.status}`);
+  return json;
+}
+
+function fmt(v) {
+  if (v === null || v === undefined) return '-';
+  if (typeof v === 'object') return JSON.stringify(v);
+  return String(v);
+}
+
+function renderStatus(s) {
+  $('robot').textContent = fmt(s.robot && s.robot.name !== undefined ? s.robot.name : s.robot);
+  $('recording').textContent = fmt(s.recording && s.recording.state !== undefined ? s.recording.state : s.recording);
+  const rows = [];
+  const streams = Object.assign({}, s.streams || {}, (s.web && s.web.streams) || {});
+  for (const [name, st] of Object.entries(streams)) {
+    rows.push(`<tr><td>${name}</td><td>${st.rate_hz}</td><td>${st.frames}</td><td>${st.dropped}</td></tr>`);
+  }
+  $('streams').innerHTML = rows.join('');
+  if (s.engaged && typeof s.engaged === 'object') {
+    for (const arm of ['left', 'right']) {
+      if (typeof s.engaged[arm] === 'boolean') state.engaged[arm] = s.engaged[arm];
+    }
+  }
+  render();
+}
+
+async function pollStatus() {
+  try {
+    renderStatus(await api('/api/status'));
+    $('status-error').textContent = '';
+  } catch (err) {
+    $('status-error').textContent = `status: ${err.message}`;
+  }
+  setTimeout(pollStatus, 1000);
+}
+
+async function main() {
+  if (params.get('emulate') === '1') await installEmulator();
+  $('enter-xr').addEventListener('click', async () => {
+    try {
+      if (state.xr && state.xr.inSession) await streamer.end();
+      else await streamer.start();
+      $('xr-error').textContent = '';
+    } catch (err) {
+      $('xr-error').textContent = err.message;
+    }
+  });
+  for (const arm of ['left', 'right']) {
+    $(`engage-${arm}`).addEventListener('click', async () => {
+      try {
+        await api('/api/engage', { arm, engaged: !state.engaged[arm] });
+        state.engaged[arm] = !state.engaged[arm];
+        $('status-error').textContent = '';
+      } catch (err) {
+        $('status-error').textContent = `engage: ${err.message}`;
+      }
+      render();
+    });
+  }
+  const type = await XrStreamer.sessionType();
+  $('enter-xr').disabled = !type;
+  $('xr-error').textContent = type ? '' : 'No immersive WebXR here (open this page on the headset, or add &emulate=1).';
+  document.addEventListener('visibilitychange', render);
+  render();
+  pollStatus();
+  document.body.dataset.ready = 'true';
+}
+
+main();

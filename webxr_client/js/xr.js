@@ -1,0 +1,132 @@
+// The immersive session: samples input every XR frame and hands finished frames to `send`.
+// Draws nothing: it clears a transparent base layer, which a session needs before it delivers
+// frames. Passthrough ('immersive-ar') where supported, so the operator sees the room.
+import { encodeController, encodeHand } from './wire.js';
+
+export class XrStreamer {
+  /**
+   * @param {{send: (event: string, frame: object) => boolean, onState: (s: object) => void,
+   *          mode: () => string}} hooks  mode() returns 'controllers' or 'hands'
+   */
+  constructor(hooks) {
+    this.hooks = hooks;
+    this.session = null;
+    this.refSpace = null;
+    this.refSpaceType = null;
+    this.gl = null;
+    this.visible = true;
+    this.seq = { 'controller-data': 0, 'hand-data': 0 };
+    this.sent = { 'controller-data': 0, 'hand-data': 0 };
+    this.tracking = 'none';
+    this._onFrame = this._onFrame.bind(this);
+  }
+
+  static async sessionType() {
+    if (!navigator.xr) return null;
+    if (await navigator.xr.isSessionSupported('immersive-ar').catch(() => false)) return 'immersive-ar';
+    if (await navigator.xr.isSessionSupported('immersive-vr').catch(() => false)) return 'immersive-vr';
+    return null;
+  }
+
+  async start() {
+    const type = await XrStreamer.sessionType();
+    if (!type) throw new Error('this browser offers no immersive WebXR session');
+    const session = await navigator.xr.requestSession(type, {
+      optionalFeatures: ['local-floor', 'hand-tracking'],
+    });
+    this.session = session;
+    this.sessionType = type;
+    const canvas = document.createElement('canvas');
+    const gl = canvas.getContext('webgl2', { xrCompatible: true, alpha: true })
+      || canvas.getContext('webgl', { xrCompatible: true, alpha: true });
+    if (!gl) throw new Error('no WebGL context for the XR layer');
+    this.gl = gl;
+    session.updateRenderState({ baseLayer: new XRWebGLLayer(session, gl, { alpha: true }) });
+    await this._referenceSpace();
+    session.addEventListener('end', () => {
+      this.session = null;
+      this.refSpace = null;
+      this._state();
+    });
+    session.addEventListener('visibilitychange', () => {
+      this.visible = session.visibilityState !== 'hidden';
+      this._state();
+    });
+    session.requestAnimationFrame(this._onFrame);
+    this._state();
+  }
+
+  async end() {
+    if (this.session) await this.session.end().catch(() => {});
+  }
+
+  async _referenceSpace() {
+    const session = this.session;
+    let space;
+    try {
+      space = await session.requestReferenceSpace('local-floor');
+      this.refSpaceType = 'local-floor';
+    } catch {
+      space = await session.requestReferenceSpace('local');
+      this.refSpaceType = 'local';
+    }
+    // A recentre or a tracking-origin jump invalidates the old space: take a fresh one.
+    space.addEventListener('reset', () => {
+      if (this.session === session) this._referenceSpace().catch(() => {});
+    });
+    this.refSpace = space;
+  }
+
+  _clear(session) {
+    const gl = this.gl;
+    const layer = session.renderState.baseLayer;
+    if (!gl || !layer) return;
+    gl.bindFramebuffer(gl.FRAMEBUFFER, layer.framebuffer);
+    gl.clearColor(0, 0, 0, 0);
+    gl.clear(gl.COLOR_BUFFER_BIT | gl.DEPTH_BUFFER_BIT);
+  }
+
+  _onFrame(t, frame) {
+    const session = frame.session;
+    session.requestAnimationFrame(this._onFrame);
+    this._clear(session);
+    const ref = this.refSpace;
+    if (!ref || !this.visible || document.visibilityState === 'hidden') return;
+    const mode = this.hooks.mode();
+    const wantHands = mode === 'hands';
+    const data = [];
+    let sources = 0;
+    let index = 0;
+    for (const source of session.inputSources) {
+      index += 1;
+      if (wantHands ? !source.hand : source.hand || !source.gripSpace) continue;
+      sources += 1;
+      const item = wantHands
+        ? encodeHand(frame, source, ref, index)
+        : encodeController(frame, source, ref, index);
+      if (item && !data.some((d) => d.handedness === item.handedness)) data.push(item);
+    }
+    const tracking = data.length ? 'tracked' : sources ? 'lost' : 'none';
+    if (tracking !== this.tracking) {
+      this.tracking = tracking;
+      this._state();
+    }
+    if (!data.length) return;
+    const event = wantHands ? 'hand-data' : 'controller-data';
+    const next = this.seq[event] + 1;
+    if (this.hooks.send(event, { timestamp: Date.now(), seq: next, data })) {
+      this.seq[event] = next;
+      this.sent[event] += 1;
+    }
+  }
+
+  _state() {
+    this.hooks.onState({
+      inSession: !!this.session,
+      sessionType: this.session ? this.sessionType : null,
+      refSpace: this.refSpaceType,
+      visible: this.visible,
+      tracking: this.tracking,
+    });
+  }
+}
