@@ -77,3 +77,19 @@ def test_hub_raw_sink_never_raises() -> None:
     hub.raw_sink = boom
     hub.raw("udp", 3, b"z")
     assert set(hub.snapshot(0)) == {"webxr_handle", "webxr_hand", "udp_hand"}
+
+
+def test_hub_snapshot_is_consistent_and_counts_ingest() -> None:
+    from mirrorlimb.transport.streams import SlotSnapshot
+
+    hub = InputHub()
+    snap = SlotSnapshot()
+    hub.snapshot_slots(snap)
+    assert snap.ingest_count == 0 and snap.handle["left"] == (0, None)
+    hub.handle["left"].put(Sample("a", 1, 10))
+    hub.hand["right"].put(Sample("b", 1, 11))
+    hub.hand["right"].put(Sample("c", 2, 12))
+    hub.snapshot_slots(snap)
+    assert snap.ingest_count == 3 == hub.ingest_count
+    assert snap.handle["left"][1] is not None and snap.handle["left"][1].frame == "a"
+    assert snap.hand["right"][0] == 2

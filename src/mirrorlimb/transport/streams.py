@@ -22,7 +22,7 @@ import tempfile
 import threading
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Generic, TypeVar
 
@@ -41,11 +41,26 @@ class Sample(Generic[T]):
     source: str = ""
 
 
-class LatestSlot(Generic[T]):
-    """Holds the newest sample of one stream; thread-safe (the control tick may run elsewhere)."""
+class _Counter:
+    """A lock and an ingest counter shared by the slots of one hub."""
 
     def __init__(self) -> None:
-        self._lock = threading.Lock()
+        self.lock = threading.Lock()
+        self.count = 0
+
+
+class LatestSlot(Generic[T]):
+    """Holds the newest sample of one stream; thread-safe (the control tick runs elsewhere).
+
+    Slots of one :class:`InputHub` share a lock and an ingest counter, so the control tick can
+    take one consistent snapshot of all of them (:meth:`InputHub.snapshot_slots`), and replay
+    can reproduce exactly which samples a tick saw by feeding payloads until the counter
+    matches.
+    """
+
+    def __init__(self, counter: _Counter | None = None) -> None:
+        self._counter = counter if counter is not None else _Counter()
+        self._lock = self._counter.lock
         self._sample: Sample[T] | None = None
         self._version = 0
 
@@ -53,6 +68,7 @@ class LatestSlot(Generic[T]):
         with self._lock:
             self._sample = sample
             self._version += 1
+            self._counter.count += 1
 
     def get(self) -> Sample[T] | None:
         with self._lock:
@@ -63,10 +79,14 @@ class LatestSlot(Generic[T]):
         with self._lock:
             return self._version, self._sample
 
+    def _get_versioned_locked(self) -> tuple[int, Sample[T] | None]:
+        return self._version, self._sample
+
     def clear(self) -> None:
         with self._lock:
             self._sample = None
             self._version += 1
+            self._counter.count += 1
 
 
 class StreamStats:
@@ -188,8 +208,9 @@ class InputHub:
     """
 
     def __init__(self) -> None:
-        self.handle: dict[str, LatestSlot[Any]] = {s: LatestSlot() for s in SIDES}
-        self.hand: dict[str, LatestSlot[Any]] = {s: LatestSlot() for s in SIDES}
+        self._counter = _Counter()
+        self.handle: dict[str, LatestSlot[Any]] = {s: LatestSlot(self._counter) for s in SIDES}
+        self.hand: dict[str, LatestSlot[Any]] = {s: LatestSlot(self._counter) for s in SIDES}
         self.stats: dict[str, StreamStats] = {name: StreamStats(name) for name in STREAMS}
         self.raw_sink: RawSink | None = None
 
@@ -202,5 +223,28 @@ class InputHub:
             except Exception:  # the recorder must never break input handling
                 logging.getLogger(__name__).exception("raw sink failed")
 
+    @property
+    def ingest_count(self) -> int:
+        """Samples put into any slot so far (replay feeds payloads until this matches)."""
+        with self._counter.lock:
+            return self._counter.count
+
+    def snapshot_slots(self, out: SlotSnapshot) -> None:
+        """Fill ``out`` with every slot's (version, sample) and the ingest count, atomically."""
+        with self._counter.lock:
+            for side in SIDES:
+                out.handle[side] = self.handle[side]._get_versioned_locked()
+                out.hand[side] = self.hand[side]._get_versioned_locked()
+            out.ingest_count = self._counter.count
+
     def snapshot(self, now_ns: int) -> dict[str, Any]:
         return {name: st.snapshot(now_ns) for name, st in self.stats.items()}
+
+
+@dataclass
+class SlotSnapshot:
+    """What one control tick saw: per side ``(version, sample or None)`` for both kinds."""
+
+    handle: dict[str, tuple[int, Sample[Any] | None]] = field(default_factory=dict)
+    hand: dict[str, tuple[int, Sample[Any] | None]] = field(default_factory=dict)
+    ingest_count: int = 0
