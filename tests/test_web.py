@@ -241,7 +241,7 @@ BAD_HAND_FRAMES: list[tuple[str, Any, str]] = [
             "data": [
                 {**hand_frame(2)["data"][0], "joints": hand_frame(2)["data"][0]["joints"][::-1]}
             ],
-        },  # fmt: skip
+        },
         "bad_joints",
     ),
     ("null", None, "bad_type"),
@@ -388,7 +388,8 @@ async def test_api_callbacks(make_server: MakeServer, http: aiohttp.ClientSessio
     base = f"https://127.0.0.1:{bare.port}"
     async with http.post(base + "/api/record/start", headers=auth) as r:
         assert r.status == 503
-    async with http.post(base + "/api/engage", headers=auth, json={"arm": "left", "engaged": True}) as r:  # fmt: skip
+    left_on = {"arm": "left", "engaged": True}
+    async with http.post(base + "/api/engage", headers=auth, json=left_on) as r:
         assert r.status == 503
 
     server = await make_server(on_record=on_record, on_engage=on_engage)
@@ -399,7 +400,8 @@ async def test_api_callbacks(make_server: MakeServer, http: aiohttp.ClientSessio
         assert r.status == 200
     async with http.post(base + "/api/record/rewind", headers=auth) as r:
         assert r.status == 404
-    async with http.post(base + "/api/engage", headers=auth, json={"arm": "right", "engaged": False}) as r:  # fmt: skip
+    right_off = {"arm": "right", "engaged": False}
+    async with http.post(base + "/api/engage", headers=auth, json=right_off) as r:
         assert r.status == 200 and (await r.json())["engaged"] is False
     for bad in ({"arm": "middle", "engaged": True}, {"arm": "left", "engaged": 1}, [1], "x"):
         async with http.post(base + "/api/engage", headers=auth, json=bad) as r:

@@ -534,64 +534,90 @@ class WebServer:
         return True
 
     async def _sio_handle(self, sid: str, data: Any = None) -> None:
-        now_ns = self._clock_ns()
-        self.handle_controller_payload(sid, data, now_ns)
+        self.handle_payload(sid, EVENT_HANDLE, data, self._clock_ns())
 
     async def _sio_hand(self, sid: str, data: Any = None) -> None:
-        now_ns = self._clock_ns()
-        self.handle_hand_payload(sid, data, now_ns)
+        self.handle_payload(sid, EVENT_HAND, data, self._clock_ns())
 
-    def handle_controller_payload(self, sid: str, data: Any, now_ns: int) -> bool:
-        """Process one ``controller-data`` message; True when it reached the hub."""
+    def handle_payload(self, sid: str, event: str, data: Any, now_ns: int) -> bool:
+        """Process one Socket.IO message of ``event``; True when it reached the hub."""
+        source, stream = _EVENTS[event]
         try:
             payload = self._wire(data)
-            self.hub.raw(SOURCE_HANDLE, now_ns, payload)
-            client = self._admit(sid, EVENT_HANDLE, STREAM_HANDLE, now_ns)
+            self.hub.raw(source, now_ns, payload)
+            client = self._admit(sid, event, stream, now_ns)
             if client is None:
                 return False
-            obj = schema.parse_json(payload, self.cfg.max_message_bytes)
-            frame = schema.decode_handle_frame(obj)
-            if not self._check_seq(client, EVENT_HANDLE, frame.seq):
-                self._drop(STREAM_HANDLE, "stale", now_ns, sid, f"seq {frame.seq} not increasing")
+            robot = decode_payload(source, payload, self.cfg.max_message_bytes)
+            if not self._check_seq(client, event, robot.seq):
+                self._drop(stream, "stale", now_ns, sid, f"seq {robot.seq} not increasing")
                 return False
-            robot = frames.handle_frame_webxr_to_robot(frame)
         except ProtocolError as exc:
-            self._drop(STREAM_HANDLE, exc.reason, now_ns, sid, str(exc))
+            self._drop(stream, exc.reason, now_ns, sid, str(exc))
             return False
         except Exception as exc:  # never let odd input escape into Socket.IO
-            self._drop(STREAM_HANDLE, "internal", now_ns, sid, repr(exc))
+            self._drop(stream, "internal", now_ns, sid, repr(exc))
             return False
-        for h in robot.data:
-            self.hub.handle[h.handedness].put(Sample(h, robot.seq, now_ns, SOURCE_HANDLE))
-        self._last_timestamp_ms[STREAM_HANDLE] = robot.timestamp
-        self.hub.stats[STREAM_HANDLE].accepted(now_ns)
+        put_frame(self.hub, source, robot, now_ns)
+        self._last_timestamp_ms[stream] = robot.timestamp
         return True
 
-    def handle_hand_payload(self, sid: str, data: Any, now_ns: int) -> bool:
-        """Process one ``hand-data`` message; True when it reached the hub."""
-        try:
-            payload = self._wire(data)
-            self.hub.raw(SOURCE_HAND, now_ns, payload)
-            client = self._admit(sid, EVENT_HAND, STREAM_HAND, now_ns)
-            if client is None:
-                return False
-            obj = schema.parse_json(payload, self.cfg.max_message_bytes)
-            frame = schema.decode_hand_frame(obj)
-            if not self._check_seq(client, EVENT_HAND, frame.seq):
-                self._drop(STREAM_HAND, "stale", now_ns, sid, f"seq {frame.seq} not increasing")
-                return False
-            robot = frames.hand_frame_webxr_to_robot(frame)
-        except ProtocolError as exc:
-            self._drop(STREAM_HAND, exc.reason, now_ns, sid, str(exc))
-            return False
-        except Exception as exc:
-            self._drop(STREAM_HAND, "internal", now_ns, sid, repr(exc))
-            return False
-        for h in robot.data:
-            self.hub.hand[h.handedness].put(Sample(h, robot.seq, now_ns, SOURCE_HAND))
-        self._last_timestamp_ms[STREAM_HAND] = robot.timestamp
-        self.hub.stats[STREAM_HAND].accepted(now_ns)
-        return True
+
+_EVENTS: dict[str, tuple[str, str]] = {
+    EVENT_HANDLE: (SOURCE_HANDLE, STREAM_HANDLE),
+    EVENT_HAND: (SOURCE_HAND, STREAM_HAND),
+}
+
+
+def decode_payload(
+    source: str, payload: str | bytes, max_bytes: int = 65536
+) -> schema.HandleFrame | schema.HandFrame:
+    """Parse, validate and convert one wire payload of ``source`` to the robot frame.
+
+    ``source`` is ``"socketio:controller-data"`` or ``"socketio:hand-data"`` (as recorded by
+    :meth:`InputHub.raw`). Raises :class:`ProtocolError` (with ``.reason``) on bad input.
+    """
+    obj = schema.parse_json(payload, max_bytes)
+    if source == SOURCE_HANDLE:
+        return frames.handle_frame_webxr_to_robot(schema.decode_handle_frame(obj))
+    if source == SOURCE_HAND:
+        return frames.hand_frame_webxr_to_robot(schema.decode_hand_frame(obj))
+    raise ProtocolError("bad_source", f"unknown Socket.IO source {source!r:.40}")
+
+
+def put_frame(
+    hub: InputHub,
+    source: str,
+    robot_frame: schema.HandleFrame | schema.HandFrame,
+    recv_ns: int,
+) -> None:
+    """Put each side of a robot-frame frame into the hub's slots; count it as accepted."""
+    if isinstance(robot_frame, schema.HandleFrame):
+        for h in robot_frame.data:
+            hub.handle[h.handedness].put(Sample(h, robot_frame.seq, recv_ns, source))
+        hub.stats[STREAM_HANDLE].accepted(recv_ns)
+    else:
+        for hand in robot_frame.data:
+            hub.hand[hand.handedness].put(Sample(hand, robot_frame.seq, recv_ns, source))
+        hub.stats[STREAM_HAND].accepted(recv_ns)
+
+
+def ingest_payload(
+    hub: InputHub, source: str, payload: str | bytes, recv_ns: int, max_bytes: int = 65536
+) -> bool:
+    """Decode one recorded wire payload and put it into ``hub`` (replay's entry point).
+
+    No controller, rate or sequence checks (those were applied live); a bad payload is counted
+    under its reason and dropped. True when it reached the slots.
+    """
+    stream = STREAM_HANDLE if source == SOURCE_HANDLE else STREAM_HAND
+    try:
+        robot = decode_payload(source, payload, max_bytes)
+    except ProtocolError as exc:
+        hub.stats[stream].dropped(exc.reason)
+        return False
+    put_frame(hub, source, robot, recv_ns)
+    return True
 
 
 def _dumps(obj: Any) -> str:
