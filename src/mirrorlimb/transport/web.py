@@ -294,6 +294,7 @@ class WebServer:
         r = self.app.router
         r.add_get("/", self._index)
         r.add_get("/index.html", self._index)
+        r.add_get("/favicon.ico", self._no_content)
         r.add_get("/api/status", self._api_status)
         r.add_post("/api/record/{action}", self._api_record)
         r.add_post("/api/engage", self._api_engage)
@@ -307,6 +308,9 @@ class WebServer:
             path = node_modules / sub
             if path.is_dir():
                 r.add_static(f"/vendor/{prefix}/", path, follow_symlinks=False)
+
+    async def _no_content(self, request: web.Request) -> web.StreamResponse:
+        return web.Response(status=204)
 
     async def _index(self, request: web.Request) -> web.StreamResponse:
         page = self.client_dir / "index.html"

@@ -1,0 +1,181 @@
+"""The headset page in Debian's chromium with the iwer WebXR emulator, against the real server.
+
+One server (in a thread with its own event loop) and one browser for the module; the page is
+opened with ``?emulate=1`` so iwer provides an emulated Meta Quest 3; tests script the emulated
+device from Python and check what the server put into the hub, after conversion to the robot
+frame.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import shutil
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from mirrorlimb.config import ServerConfig
+from mirrorlimb.transport import tls
+from mirrorlimb.transport.streams import InputHub
+from mirrorlimb.transport.web import CLIENT_DIR, WebServer
+from support import require, require_executable
+
+pytestmark = pytest.mark.browser
+
+TOKEN = "browser-test-token"
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--ignore-certificate-errors",
+]
+
+
+def wait_until(cond: Callable[[], Any], timeout_s: float = 15.0) -> Any:
+    """Poll ``cond`` until it returns something truthy; fail when it never does."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = cond()
+        if value:
+            return value
+        time.sleep(0.02)
+    raise AssertionError("condition not reached")
+
+
+class ServerThread:
+    """A WebServer on 127.0.0.1:0 running in its own event-loop thread."""
+
+    def __init__(self, data_dir: Path) -> None:
+        self.cert = tls.ensure_certificate(data_dir)
+        self.hub = InputHub()
+        self.loop = asyncio.new_event_loop()
+        self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)
+        self.thread.start()
+        cfg = dataclasses.replace(ServerConfig(), host="127.0.0.1", port=0)
+        self.server = WebServer(
+            cfg,
+            self.hub,
+            token=TOKEN,
+            cert_file=self.cert.path,
+            key_file=self.cert.key_path,
+            latest_dir=data_dir / "latest",
+            status=lambda: {"robot": "browser-test", "recording": "idle"},
+        )
+        self.call(self.server.start())
+
+    def call(self, coro: Any) -> Any:
+        return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout=10)
+
+    def close(self) -> None:
+        self.call(self.server.close())
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self.thread.join(timeout=5)
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerThread]:
+    st = ServerThread(tmp_path_factory.mktemp("browser-data"))
+    yield st
+    st.close()
+
+
+@pytest.fixture(scope="module")
+def page(server: ServerThread) -> Iterator[Any]:
+    chromium = require_executable("chromium")
+    require(
+        (CLIENT_DIR / "node_modules" / "iwer").is_dir()
+        and (CLIENT_DIR / "node_modules" / "socket.io-client").is_dir(),
+        "the page's npm packages are not installed (run `npm ci` in webxr_client/)",
+    )
+    from playwright.sync_api import sync_playwright
+
+    errors: list[str] = []
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=shutil.which(chromium), args=CHROMIUM_ARGS)
+        pg = browser.new_page()
+        pg.on("pageerror", lambda e: errors.append(str(e)))
+        pg.goto(f"https://127.0.0.1:{server.server.port}/?emulate=1&token={TOKEN}")
+        pg.wait_for_selector("body[data-ready='true'][data-role='controller']", timeout=20000)
+        pg.click("#enter-xr")
+        pg.wait_for_selector("body[data-in-xr='true']", timeout=20000)
+        yield pg
+        browser.close()
+    assert errors == []
+
+
+def set_mode(page: Any, mode: str) -> None:
+    """Pick the input mode on the page and the matching emulated input on the device."""
+    device_mode = "hand" if mode == "hands" else "controller"
+    page.evaluate(f"window.__xrDevice.primaryInputMode = '{device_mode}'")
+    # iwer's canvas overlays the 2D page, so dispatch the click on the radio itself.
+    page.locator(f"input[name='mode'][value='{mode}']").dispatch_event("click")
+
+
+def fresh_sample(server: ServerThread, kind: str, side: str, after_frames: int = 3) -> Any:
+    """A sample of ``hub.<kind>[side]`` produced at least ``after_frames`` frames from now."""
+    slot = getattr(server.hub, kind)[side]
+    first = wait_until(slot.get)
+    return wait_until(
+        lambda: (s := slot.get()) is not None and s.seq >= first.seq + after_frames and s
+    )
+
+
+def test_controller_motion_and_trigger_arrive_in_the_robot_frame(
+    page: Any, server: ServerThread
+) -> None:
+    set_mode(page, "controllers")
+    page.evaluate("window.__xrDevice.controllers.right.position.set(0.2, 1.3, -0.4)")
+    before = fresh_sample(server, "handle", "right")
+    # 10 cm along WebXR -Z (forward) is 10 cm along robot +X.
+    page.evaluate("window.__xrDevice.controllers.right.position.set(0.2, 1.3, -0.5)")
+    after = fresh_sample(server, "handle", "right")
+    delta_m = after.frame.pose.position - before.frame.pose.position
+    np.testing.assert_allclose(delta_m, [0.1, 0.0, 0.0], atol=1.0e-3 + 1e-9)
+    np.testing.assert_allclose(
+        after.frame.pose.orientation_xyzw, before.frame.pose.orientation_xyzw, atol=2e-3
+    )
+    assert after.frame.handedness == "right"
+    assert after.frame.buttons[0].value == 0.0
+
+    page.evaluate("window.__xrDevice.controllers.right.updateButtonValue('trigger', 1)")
+    pressed = fresh_sample(server, "handle", "right")
+    assert pressed.frame.buttons[0].value == 1.0 and pressed.frame.buttons[0].pressed
+    page.evaluate("window.__xrDevice.controllers.right.updateButtonValue('trigger', 0)")
+    assert server.hub.handle["left"].get() is not None
+    assert server.hub.stats["webxr_handle"].drops == {}
+
+
+def test_page_reconnects_after_the_server_drops_it(page: Any, server: ServerThread) -> None:
+    set_mode(page, "controllers")
+    sid = server.server.controller_sid
+    assert sid is not None
+    server.call(server.server.sio.disconnect(sid))
+    wait_until(lambda: server.server.controller_sid not in (None, sid))
+    resumed = fresh_sample(server, "handle", "right")
+    assert resumed.frame.handedness == "right"
+    page.wait_for_selector("body[data-connected='true'][data-role='controller']")
+
+
+def test_hand_tracking_arrives_as_26_joint_hands(page: Any, server: ServerThread) -> None:
+    set_mode(page, "hands")
+    for side in ("left", "right"):
+        sample = fresh_sample(server, "hand", side)
+        assert sample.frame.handedness == side
+        assert sample.frame.joint_positions.shape == (26, 3)
+        assert np.all(np.isfinite(sample.frame.joint_positions))
+        # The wrist (OpenXR index 1) is the hand's pose.
+        np.testing.assert_allclose(sample.frame.joint_positions[1], sample.frame.pose.position)
+    assert server.hub.stats["webxr_hand"].drops == {}
+    text = page.inner_text("body")
+    assert "webxr_hand" in text and "browser-test" in text
