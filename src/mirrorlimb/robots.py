@@ -660,8 +660,9 @@ class Robot:
 
         spec.visual.headlight.ambient = [0.4, 0.4, 0.4]
         spec.visual.headlight.diffuse = [0.6, 0.6, 0.6]
-        spec.visual.global_.offwidth = 1280
-        spec.visual.global_.offheight = 960
+        spec.visual.global_.offwidth = 640
+        spec.visual.global_.offheight = 480
+        spec.visual.quality.shadowsize = 0
         tex = spec.add_texture(
             name="mirrorlimb_grid",
             type=mujoco.mjtTexture.mjTEXTURE_2D,
@@ -683,7 +684,7 @@ class Robot:
             group=0,
         )
         spec.worldbody.add_light(
-            name="sun", pos=[0.5, 0, 3.0], dir=[0, 0, -1], diffuse=[0.7, 0.7, 0.7]
+            name="sun", pos=[0.5, 0, 3.0], dir=[0, 0, -1], diffuse=[0.7, 0.7, 0.7], castshadow=False
         )
         if not self.definition.scene:
             return

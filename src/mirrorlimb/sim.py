@@ -188,6 +188,10 @@ class Sim:
         if r is None:
             if self._closed:
                 raise RobotError("sim is closed")
+            vis = self.model.vis.global_
+            # The offscreen buffer must hold the largest image asked for.
+            vis.offwidth = max(int(vis.offwidth), int(width))
+            vis.offheight = max(int(vis.offheight), int(height))
             r = mujoco.Renderer(self.model, height=int(height), width=int(width))
             self._renderers[key] = r
         r.update_scene(self.data, camera=camera)
