@@ -194,7 +194,9 @@ class IkConfig:
     )
     position_only: bool = _f(False, doc="solve for position only")
     max_iterations: int = _f(20, lo=1, hi=1000, doc="iterations per arm per tick")
-    damping: float = _f(1e-3, lo=1e-9, hi=10.0, doc="damped least squares lambda")
+    damping: float = _f(
+        1e-6, lo=1e-12, hi=10.0, doc="base damping (m^2); the squared error is added to it"
+    )
     posture_weight: float = _f(0.05, lo=0.0, hi=10.0, doc="null-space pull to the rest posture")
     tolerance_m: float = _f(1e-4, lo=1e-7, hi=0.1, doc="converged below this position error")
     tolerance_rad: float = _f(1e-3, lo=1e-7, hi=1.0, doc="converged below this rotation error")
