@@ -130,8 +130,21 @@ def _pct(values_ns: list[int], scale: float = 1e-3) -> dict[str, float]:
     }
 
 
+class _NoopSink:
+    """The baseline's stand-in for the recorder: same calls, no work (shows OS jitter)."""
+
+    def write(self, topic: str, log_time_ns: int, message: Any) -> bool:
+        return True
+
+    def write_raw(self, source: str, recv_ns: int, payload: bytes | str) -> bool:
+        return True
+
+    def write_image(self, camera: str, log_time_ns: int, jpeg: bytes, frame_id: str) -> bool:
+        return True
+
+
 def _realtime(
-    rec: Recorder | None, duration_s: float, jpeg: list[bytes], raw: str, work_n: int
+    rec: Recorder | _NoopSink, duration_s: float, jpeg: list[bytes], raw: str, work_n: int
 ) -> dict[str, Any]:
     write_ns: list[int] = []
     work_ns: list[int] = []
@@ -151,35 +164,36 @@ def _realtime(
         work_ns.append(pc() - w0)
         msgs = _tick_messages(t_ns, k)
         tick_total = 0
-        if rec is not None:
-            while next_raw <= t_ns:
-                a = pc()
-                rec.write_raw("socketio:hand-data", next_raw, raw)
-                d = pc() - a
-                write_ns.append(d)
-                tick_total += d
-                next_raw += RAW_PERIOD_NS
-            for topic, msg in msgs:
-                a = pc()
-                rec.write(topic, t_ns, msg)
-                d = pc() - a
-                write_ns.append(d)
-                tick_total += d
-            if next_cam <= t_ns:
-                a = pc()
-                rec.write_image("head", t_ns, jpeg[k % len(jpeg)], "head_camera")
-                d = pc() - a
-                write_ns.append(d)
-                tick_total += d
-                next_cam += CAMERA_PERIOD_NS
-            tick_write_ns.append(tick_total)
-    out: dict[str, Any] = {"ticks": n_ticks, "control_work_us": _pct(work_ns)}
-    if rec is not None:
-        out["writes"] = len(write_ns)
-        out["write_us"] = _pct(write_ns)
-        out["per_tick_recorder_us"] = _pct(tick_write_ns)
-        out["longest_producer_stall_ms"] = round(max(write_ns) / 1e6, 3)
-    return out
+        while next_raw <= t_ns:
+            a = pc()
+            rec.write_raw("socketio:hand-data", next_raw, raw)
+            d = pc() - a
+            write_ns.append(d)
+            tick_total += d
+            next_raw += RAW_PERIOD_NS
+        for topic, msg in msgs:
+            a = pc()
+            rec.write(topic, t_ns, msg)
+            d = pc() - a
+            write_ns.append(d)
+            tick_total += d
+        if next_cam <= t_ns:
+            a = pc()
+            rec.write_image("head", t_ns, jpeg[k % len(jpeg)], "head_camera")
+            d = pc() - a
+            write_ns.append(d)
+            tick_total += d
+            next_cam += CAMERA_PERIOD_NS
+        tick_write_ns.append(tick_total)
+    return {
+        "ticks": n_ticks,
+        "control_work_us": _pct(work_ns),
+        "writes": len(write_ns),
+        "write_us": _pct(write_ns),
+        "writes_over_1ms": sum(1 for d in write_ns if d > 1_000_000),
+        "per_tick_recorder_us": _pct(tick_write_ns),
+        "longest_producer_stall_ms": round(max(write_ns) / 1e6, 3),
+    }
 
 
 def _throughput(rec: Recorder, n_ticks: int, jpeg: list[bytes], raw: str) -> dict[str, Any]:
@@ -223,14 +237,22 @@ def _throughput(rec: Recorder, n_ticks: int, jpeg: list[bytes], raw: str) -> dic
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="short run for development")
+    ap.add_argument(
+        "--switch-interval-ms",
+        type=float,
+        default=None,
+        help="set sys.setswitchinterval (the GIL hand-over bound; Python's default is 5 ms)",
+    )
     args = ap.parse_args()
+    if args.switch_interval_ms is not None:
+        sys.setswitchinterval(args.switch_interval_ms / 1e3)
     duration_s = 2.0 if args.quick else 10.0
     n_ticks = 1000 if args.quick else 6000
     jpeg = _jpegs()
     raw = _raw_hand_text()
     work_n = _calibrate_work()
     with tempfile.TemporaryDirectory() as d:
-        baseline = _realtime(None, duration_s, jpeg, raw, work_n)
+        baseline = _realtime(_NoopSink(), duration_s, jpeg, raw, work_n)
         cfg = RecordConfig(dir=d)
         rec = Recorder(cfg, robot="bench", config_text="", version="bench")
         path = rec.start()
@@ -253,6 +275,7 @@ def main() -> int:
         "benchmark": "record",
         "quick": args.quick,
         "python": platform.python_version(),
+        "gil_switch_interval_ms": sys.getswitchinterval() * 1e3,
         "mix": {
             "tick_hz": 100,
             "tick_topics": 8,
