@@ -553,3 +553,16 @@ def test_info_on_a_truncated_file(
     assert "TRUNCATED" in out
     assert cli.main(["info", str(tmp_path / "missing.mcap")]) == 1
     assert "cannot read episode" in capsys.readouterr().err
+
+
+def test_input_hub_raw_sink_feeds_input_raw(rec: Recorder) -> None:
+    from mirrorlimb.transport.streams import InputHub
+
+    hub = InputHub()
+    hub.raw_sink = rec.raw_sink
+    path = rec.start()
+    hub.raw("socketio:hand-data", 5, '{"seq": 1}')
+    hub.raw("udp", 6, b"\x01\x02")
+    rec.stop()
+    got = [(t, m["source"], m["encoding"]) for _, t, m in read_episode(path)]
+    assert got == [(5, "socketio:hand-data", "json"), (6, "udp", "base64")]

@@ -178,7 +178,7 @@ class GateConfig:
     )
     smoothing: str = _f("kalman", choices=("none", "kalman"), doc="smoother after layer 1")
     kalman_accel_noise_m_s2: float = _f(
-        1.0, lo=1e-6, hi=1e6, doc="constant-velocity model acceleration noise (1 sigma)"
+        0.1, lo=1e-6, hi=1e6, doc="constant-velocity model acceleration noise (1 sigma)"
     )
     kalman_measurement_noise_m: float = _f(
         0.001, lo=1e-6, hi=1.0, doc="expected input position noise (1 sigma)"

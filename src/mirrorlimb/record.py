@@ -227,6 +227,10 @@ class Recorder:
         q.append(("/input/raw", _RAW, recv_ns, payload, source))
         return True
 
+    def raw_sink(self, source: str, recv_ns: int, payload: bytes | str) -> None:
+        """:meth:`write_raw` typed as ``InputHub.raw_sink`` (``hub.raw_sink = rec.raw_sink``)."""
+        self.write_raw(source, recv_ns, payload)
+
     def write_image(self, camera: str, log_time_ns: int, jpeg: bytes, frame_id: str) -> bool:
         """``/camera/<camera>``: one JPEG image as ``foxglove.CompressedImage``."""
         topic = "/camera/" + camera
