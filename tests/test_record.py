@@ -566,3 +566,26 @@ def test_input_hub_raw_sink_feeds_input_raw(rec: Recorder) -> None:
     rec.stop()
     got = [(t, m["source"], m["encoding"]) for _, t, m in read_episode(path)]
     assert got == [(5, "socketio:hand-data", "json"), (6, "udp", "base64")]
+
+
+def test_stop_on_a_stalled_disk_gives_up_with_an_error(tmp_path: Path) -> None:
+    files: list[StallingFile] = []
+
+    def opener(p: Path) -> StallingFile:
+        files.append(StallingFile(p))
+        return files[-1]
+
+    rec = _recorder(tmp_path, opener, chunk_max_age_s=0.01)
+    first = rec.start()
+    files[0].gate.clear()
+    rec.write("/metrics", 0, {"i": 0})
+    _wait(files[0].stalled.is_set, "the writer thread to block in flush")
+    assert rec.stop(timeout_s=0.1) == first
+    assert "did not finish" in (rec.stats()["error"] or "")
+    second = rec.start()  # a new episode does not wait for the stuck one
+    rec.write("/metrics", 1, {"i": 1})
+    files[0].gate.set()  # the old writer finishes its own file, not the new one
+    rec.stop()
+    assert [m["i"] for _, _, m in read_episode(second)] == [1]
+    _wait(lambda: summarize(first)["complete"], "the stuck writer to finish its file")
+    assert [m["i"] for _, _, m in read_episode(first)] == [0]

@@ -145,6 +145,7 @@ class _Episode:
         self.last_log_ns: dict[int, int] = {}
         self.chunk_bytes = 0
         self.chunk_opened_s = 0.0
+        self.stop_requested = False
         self.finished = False
 
 
@@ -184,7 +185,6 @@ class Recorder:
         self._known_topics = frozenset(mcap_schemas.TOPIC_SCHEMAS)
         self._accepting = False  # producer fast-path flag
         self._failed = False
-        self._stop_requested = False
         self._lifecycle = threading.Lock()
         self._stats_lock = threading.Lock()
         self._thread: threading.Thread | None = None
@@ -283,15 +283,19 @@ class Recorder:
             try:
                 directory.mkdir(parents=True, exist_ok=True)
                 episode = self._open_episode(directory, wall_ns)
-            except (OSError, McapError) as exc:
+            except (OSError, McapError, RecordingError) as exc:
                 self._fail_text(f"cannot start an episode in {directory}: {exc}")
                 raise RecordingError(self._error or str(exc)) from exc
             self._episode = episode
             self._last_path = episode.path
-            self._queue.clear()
-            self._stop_requested = False
+            # A fresh queue per episode: a writer thread that outlived stop()'s timeout keeps
+            # its own queue and episode and never takes messages of the next one.
+            self._queue = deque()
             self._thread = threading.Thread(
-                target=self._run, args=(episode,), name="mirrorlimb-recorder", daemon=True
+                target=self._run,
+                args=(episode, self._queue),
+                name="mirrorlimb-recorder",
+                daemon=True,
             )
             self._accepting = True
             self._thread.start()
@@ -339,23 +343,30 @@ class Recorder:
             raise
         return episode
 
-    def stop(self) -> Path | None:
+    def stop(self, timeout_s: float = 30.0) -> Path | None:
         """Drain the queue, finish the file (summary, indexes, footer); idempotent.
 
-        Blocks until the writer thread is done: call it off the event loop. Returns the
-        episode path (also after a write failure: the file then ends at its last good chunk),
-        or None if no episode was started.
+        Blocks until the writer thread is done, at most ``timeout_s`` (a hung disk): call it
+        off the event loop. Returns the episode path (also after a write failure: the file
+        then ends at its last good chunk), or None if no episode was started.
         """
         with self._lifecycle:
-            return self._stop_locked()
+            return self._stop_locked(timeout_s)
 
-    def _stop_locked(self) -> Path | None:
+    def _stop_locked(self, timeout_s: float = 30.0) -> Path | None:
         self._accepting = False
         self._failed = False  # after a stop, writes are idle again; the error text stays
         thread = self._thread
         if thread is not None:
-            self._stop_requested = True
-            thread.join()
+            if self._episode is not None:
+                self._episode.stop_requested = True
+            thread.join(timeout_s)
+            if thread.is_alive():
+                self._fail_text(
+                    f"the writer of {self._last_path} did not finish within {timeout_s} s "
+                    "(disk stalled?); the file may lack its summary"
+                )
+                self._failed = False
             self._thread = None
         self._episode = None
         return self._last_path
@@ -453,8 +464,7 @@ class Recorder:
             ep.channels[topic] = cid
         return cid
 
-    def _run(self, ep: _Episode) -> None:
-        q = self._queue
+    def _run(self, ep: _Episode, q: deque[tuple[str, int, int, Any, Any]]) -> None:
         max_age_s = self.cfg.chunk_max_age_s
         chunk_limit = self.cfg.chunk_bytes
         busy_since_ns = time.perf_counter_ns()
@@ -463,7 +473,7 @@ class Recorder:
                 try:
                     item = q.popleft()
                 except IndexError:
-                    if self._stop_requested:
+                    if ep.stop_requested:
                         break
                     if ep.chunk_bytes and time.monotonic() - ep.chunk_opened_s >= max_age_s:
                         self._close_chunk(ep)
@@ -486,7 +496,7 @@ class Recorder:
                     busy_since_ns = time.perf_counter_ns()
             self._finish(ep)
         except Exception as exc:  # thread boundary: any failure stops the episode, loudly
-            self._fail(ep, exc)
+            self._fail(ep, q, exc)
 
     def _add(self, ep: _Episode, item: tuple[str, int, int, Any, Any]) -> None:
         topic, kind, log_time_ns, a, b = item
@@ -532,11 +542,13 @@ class Recorder:
         ep.finished = True
         log.info("finished %s (%d messages)", ep.path, sum(self._written.values()))
 
-    def _fail(self, ep: _Episode, exc: BaseException) -> None:
+    def _fail(
+        self, ep: _Episode, q: deque[tuple[str, int, int, Any, Any]], exc: BaseException
+    ) -> None:
         self._accepting = False
         self._failed = True
         self._fail_text(f"recording stopped: writing {ep.path} failed: {exc}")
-        self._queue.clear()
+        q.clear()
         with contextlib.suppress(Exception):
             ep.stream.close()
 
