@@ -16,7 +16,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import IO, Any
 
-import jsonschema
+import jsonschema  # type: ignore[import-untyped]
 import numpy as np
 import pytest
 from mcap.reader import make_reader
@@ -512,7 +512,7 @@ def _small_episode(rec: Recorder) -> Path:
     path = rec.start()
     for k in range(100):
         t = 1_000_000_000 + k * 10_000_000
-        failed = ("l1_jitter_raw",) if k % 10 == 0 else ()
+        failed: tuple[str, ...] = ("l1_jitter_raw",) if k % 10 == 0 else ()
         failed += ("l4_jump_ik",) if k % 25 == 0 else ()
         rec.write("/gate", t, _gate("left", not failed, failed))
         rec.write("/ik", t, {"arm": "left", "q": [0.0], "iterations": 2, "solve_time_ms": 0.5})
