@@ -107,7 +107,7 @@ UNITY_TO_ROBOT_JOINT = _unity_to_robot_joint_map()
 # Both range checks in one reduction (small-array numpy calls cost ~1 us each): column 0 of
 # ``(row * row) @ _CHECK_W`` is |p|^2 scaled so that [0, MAX_COORD_M^2] becomes [0, 1], column 1
 # is |q|^2 scaled so that 1 +- _Q2_TOL becomes c +- 0.5; a row passes when both columns are
-# within 0.5 of _CHECK_C. NaN fails every comparison, so it falls to the slow path as well.
+# within 0.5 of _CHECK_C.
 _Q2_TOL = 2.0 * QUAT_NORM_TOLERANCE  # | |q|^2 - 1 | <= 2 tol  <=>  |q| = 1 +- tol (1st order)
 _CHECK_W = np.zeros((7, 2))
 _CHECK_W[:3, 0] = 1.0 / MAX_COORD_M**2
@@ -160,15 +160,16 @@ class DecodedHandPacket:
 def _joints(data: bytes, offset: int, valid_mask: int) -> tuple[F32, NDArray[np.float64]]:
     """Wire joints at ``offset`` and their robot-frame rows, validated (fast path first)."""
     wire = np.frombuffer(data, "<f4", NUM_JOINTS * 7, offset).reshape(NUM_JOINTS, 7)
+    # First, so that no inf reaches a product with 0 below (numpy would warn).
+    if not np.isfinite(wire).all():
+        raise ProtocolError("nan", "hand packet holds NaN or infinite values")
     robot = wire @ UNITY_TO_ROBOT_JOINT
     dev = np.abs((robot * robot) @ _CHECK_W - _CHECK_C)
     if valid_mask != ALL_VALID:
         dev[:, 1] *= (valid_mask >> _BIT_INDEX) & 1
-    if dev.max() <= 0.5:  # False for NaN too
+    if dev.max() <= 0.5:
         return wire, robot
     # Slow path, bad input only: say why.
-    if not np.isfinite(wire).all():
-        raise ProtocolError("nan", "hand packet holds NaN or infinite values")
     if dev[:, 0].max() > 0.5:
         raise ProtocolError("out_of_range", f"a joint is further than {MAX_COORD_M} m out")
     j = int(np.argmax(dev[:, 1]))
@@ -327,6 +328,8 @@ class ReplayGuard:
         self.max_age_ns = max_age_ns
         self.expiry_ns = expiry_ns
         self.streams: dict[tuple[str, int], StreamState] = {}
+        #: Counts of forgotten streams: received, lost, reordered, resyncs.
+        self.retired = [0, 0, 0, 0]
         self._active: list[tuple[str, int]] = [("", -(1 << 62)), ("", -(1 << 62))]
 
     def claim(self, source: str, hand_id: int, recv_ns: int) -> bool:
@@ -338,6 +341,31 @@ class ReplayGuard:
         """Record that a packet of ``source`` for ``hand_id`` was accepted."""
         self._active[hand_id] = (source, recv_ns)
 
+    def _new_stream(self, key: tuple[str, int], st: StreamState) -> None:
+        # Forget silent streams here (rare: a new stream per sender start) so the dict stays
+        # small; their counts go to ``retired``.
+        now_ns = st.last_accept_ns
+        for k in [k for k, v in self.streams.items() if now_ns - v.last_accept_ns > self.expiry_ns]:
+            self._retire(self.streams.pop(k))
+        self.streams[key] = st
+
+    def _retire(self, st: StreamState) -> None:
+        r = self.retired
+        r[0] += st.received
+        r[1] += st.lost
+        r[2] += st.reordered
+        r[3] += st.resyncs
+
+    def totals(self) -> dict[str, int]:
+        """Counts over every stream so far: received, lost (gaps), reordered, resyncs."""
+        r = list(self.retired)
+        for st in self.streams.values():
+            r[0] += st.received
+            r[1] += st.lost
+            r[2] += st.reordered
+            r[3] += st.resyncs
+        return {"received": r[0], "lost": r[1], "reordered": r[2], "resyncs": r[3]}
+
     def check(
         self, source: str, hand_id: int, seq: int, sender_ns: int, recv_ns: int
     ) -> str | None:
@@ -346,7 +374,7 @@ class ReplayGuard:
         st = self.streams.get(key)
         offset = recv_ns - sender_ns
         if st is None or recv_ns - st.last_accept_ns > self.expiry_ns:
-            self.streams[key] = StreamState(seq, 1, offset, recv_ns, recv_ns)
+            self._new_stream(key, StreamState(seq, 1, offset, recv_ns, recv_ns))
             return None
         d = seq - st.highest_seq
         if d > 0:
