@@ -47,8 +47,9 @@ _REARM_ROT_RAD = 0.3
 # A restart seed that does not converge replaces the warm solution only if its weighted squared
 # error is below this fraction of the warm one (avoid hopping between branches).
 _RESTART_ACCEPT_RATIO = 0.25
-# Seeds perturb the rest posture by up to this fraction of each joint's range.
-_SEED_SPREAD = 0.35
+# Restart seed library: this many fixed configurations per arm, inside the limits by a margin.
+_SEED_LIBRARY = 256
+_SEED_MARGIN = 0.05
 _SEED_RNG = 20260613
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
@@ -130,17 +131,17 @@ class _Arm:
         rest = spec.rest_q_rad if spec.rest_q_rad.size == n else np.zeros(n)
         self.rest = np.clip(np.asarray(rest, dtype=np.float64), self.lo, self.hi)
 
-        # Seeds: rest posture, then fixed perturbations of it (same every run).
+        # Seed library: fixed seeded configurations spread over the joint ranges; their wrist
+        # poses are filled in by ArmIK (needs the model's data). Restarts try the rest posture
+        # and the library entries whose wrist pose is nearest the target.
         rng = np.random.default_rng(_SEED_RNG)
         span = self.hi - self.lo
-        seeds = np.empty((cfg.restarts, n))
-        for k in range(cfg.restarts):
-            if k == 0:
-                seeds[k] = self.rest
-            else:
-                offs = rng.uniform(-_SEED_SPREAD, _SEED_SPREAD, n) * span
-                seeds[k] = np.clip(self.rest + offs, self.lo, self.hi)
-        self.seeds = seeds
+        self.lib_q = rng.uniform(
+            self.lo + _SEED_MARGIN * span, self.hi - _SEED_MARGIN * span, (_SEED_LIBRARY, n)
+        )
+        self.lib_p = np.zeros((_SEED_LIBRARY, 3))
+        self.lib_R = np.zeros((_SEED_LIBRARY, 3, 3))
+        self.seeds = np.zeros((max(cfg.restarts, 1), n))
 
         # Reach bound: distance along the chain from the first arm joint to the EE frame.
         first_jid = model.getJointId(spec.joint_names[0])
@@ -215,6 +216,15 @@ class ArmIK:
                 raise RobotError(f"arm {spec.name!r} shares joints with another arm")
             used.update(int(i) for i in arm.q_idx)
             self._arms[spec.name] = arm
+        q_ref = np.clip(pin.neutral(model), model.lowerPositionLimit, model.upperPositionLimit)
+        for arm in self._arms.values():
+            q_lib = q_ref.copy()
+            for k in range(_SEED_LIBRARY):
+                q_lib[arm.q_idx] = arm.lib_q[k]
+                pin.forwardKinematics(model, self.data, q_lib)
+                oMf = pin.updateFramePlacement(model, self.data, arm.frame_id)
+                arm.lib_p[k] = oMf.translation
+                arm.lib_R[k] = oMf.rotation
         self._w_rot = 0.0 if cfg.position_only else float(cfg.orientation_weight)
         self._q = np.zeros(model.nq)
         self._lo_model = np.asarray(model.lowerPositionLimit, dtype=np.float64).copy()
@@ -458,6 +468,21 @@ class ArmIK:
             a.last_ok_q[:] = q[a.q_idx]
         return ArmSolution(conv, pos_err, rot_err, steps, restarted, False)
 
+    def _order_seeds(self, a: _Arm) -> None:
+        """a.seeds = library entries with wrist poses nearest the target, then rest last."""
+        k = self.cfg.restarts
+        d = np.sum((a.lib_p - a.p_t) ** 2, axis=1)
+        if self._w_rot > 0.0:
+            # 2 (1 - cos angle) ~ angle^2 for the rotation from the entry to the target
+            tr = np.einsum("kij,ij->k", a.lib_R, a.R_t)
+            d += self._w_rot**2 * (3.0 - tr)
+        n_lib = k - 1
+        if n_lib > 0:
+            near = np.argpartition(d, n_lib)[:n_lib]
+            near = near[np.argsort(d[near])]
+            a.seeds[:n_lib] = a.lib_q[near]
+        a.seeds[k - 1] = a.rest
+
     def _restart(
         self, a: _Arm, q: F64, warm_cost: float
     ) -> tuple[tuple[bool, float, float, float] | None, int]:
@@ -474,6 +499,8 @@ class ArmIK:
         best: tuple[bool, float, float, float] | None = None
         best_cost = warm_cost * _RESTART_ACCEPT_RATIO
         best_seed_q = np.empty(a.n)
+        if a.seed_cursor == 0:
+            self._order_seeds(a)
         while used < budget:
             k = a.seed_cursor
             q[a.q_idx] = a.seeds[k]
