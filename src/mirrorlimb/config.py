@@ -230,6 +230,10 @@ class RetargetConfig:
     step_tol_rad: float = _f(
         1e-4, lo=1e-9, hi=0.1, doc="the optimiser stops when no joint step exceeds this"
     )
+    restart_tol_m: float = _f(
+        0.002, lo=0.0, hi=1.0,
+        doc="tip error after which the optimiser retries from another seed; 0 = never",
+    )
     gripper_closed_pinch_m: float = _f(
         0.015, lo=0.0, hi=0.2, doc="human thumb-index tip distance mapped to a closed gripper"
     )
