@@ -88,7 +88,13 @@ class UdpConfig:
         500.0,
         lo=1.0,
         hi=60000.0,
-        doc="packets whose sender timestamp is older than this are dropped",
+        doc="packets delayed this much more than the stream's least-delayed packet are dropped",
+    )
+    expiry_ms: float = _f(
+        1000.0,
+        lo=50.0,
+        hi=60000.0,
+        doc="a stream silent this long is forgotten; another source may then drive its hand",
     )
 
 
