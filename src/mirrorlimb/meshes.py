@@ -85,7 +85,9 @@ def simplify_triangles(
     points, inverse = np.unique(tri.reshape(-1, 3), axis=0, return_inverse=True)
     faces = inverse.reshape(-1, 3).astype(np.int64)
     # Degenerate faces (two corners welded together) only confuse the simplifier.
-    keep = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
+    keep = (
+        (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
+    )
     faces = faces[keep]
     if len(faces) <= target_faces:
         return points, faces
@@ -98,7 +100,8 @@ def simplify_triangles(
 class MeshCache:
     """Decimated copies of STL meshes under ``cache_dir``.
 
-    ``hits`` / ``misses`` count lookups since construction (a miss runs the simplifier).
+    ``hits`` / ``misses`` count distinct files looked up since construction (a miss runs the
+    simplifier; a file referenced twice, e.g. as visual and collision mesh, counts once).
     """
 
     def __init__(self, cache_dir: Path | None = None) -> None:
@@ -106,6 +109,7 @@ class MeshCache:
         self.hits = 0
         self.misses = 0
         self.passthrough = 0
+        self._memo: dict[tuple[Path, int], Path] = {}
 
     def key(self, source: Path, target_faces: int) -> str:
         """Cache key: SHA-256 of the source bytes (first 24 hex) + target face count."""
@@ -117,6 +121,13 @@ class MeshCache:
 
         Non-STL files, and STL files already at or under the target, are returned unchanged.
         """
+        memo_key = (source, target_faces)
+        found = self._memo.get(memo_key)
+        if found is None:
+            found = self._memo[memo_key] = self._lookup(source, target_faces)
+        return found
+
+    def _lookup(self, source: Path, target_faces: int) -> Path:
         if source.suffix.lower() != ".stl":
             self.passthrough += 1
             return source

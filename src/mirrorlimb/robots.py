@@ -178,6 +178,24 @@ def _num_table(where: str, value: Any) -> dict[str, float]:
     return {str(k): _num(f"{where}.{k}", v, lo=-math.inf) for k, v in value.items()}
 
 
+_SUBTABLE_KEYS = {
+    "frames": {"name", "parent", "pos_m", "rpy_rad"},
+    "arms": {"name", "joints", "ee_frame", "rest_q_rad"},
+    "hands": {"name", "kind", "joints", "wrist_frame", "tip_frames", "open_q_rad", "closed_q_rad"},
+    "actuators": {"joints", "kp", "kv", "armature", "frictionloss", "damping"},
+    "cameras": {"name", "body", "pos_m", "xyaxes", "fovy_deg"},
+}
+
+
+def _table(where: str, value: Any, allowed: set[str]) -> dict[str, Any]:
+    if not isinstance(value, dict):
+        raise RobotError(f"{where}: must be a table")
+    extra = sorted(set(value) - allowed)
+    if extra:
+        raise RobotError(f"{where}: unknown keys {extra}; valid: {sorted(allowed)}")
+    return value
+
+
 def parse_robot_toml(name: str, folder: Path) -> RobotDef:
     """Parse and check ``folder/robot.toml`` (RobotError naming the bad key)."""
     path = folder / "robot.toml"
@@ -194,8 +212,11 @@ def parse_robot_toml(name: str, folder: Path) -> RobotDef:
         raise RobotError(f"{path}: unknown keys {extra}; valid: {sorted(known)}")
     w = f"{name}/robot.toml"
     try:
-        base = raw.get("base", {})
-        lock = raw.get("lock", {})
+        base = _table(f"{w} [base]", raw.get("base", {}), {"pos_m", "rpy_rad"})
+        lock = _table(f"{w} [lock]", raw.get("lock", {}), {"joints", "q_rad"})
+        for key, allowed in _SUBTABLE_KEYS.items():
+            for item in raw.get(key, []):
+                _table(f"{w} [[{key}]]", item, allowed)
         frames = tuple(
             FrameDef(
                 name=str(f["name"]),
@@ -277,10 +298,17 @@ def parse_robot_toml(name: str, folder: Path) -> RobotDef:
 # URDF helpers
 
 
-def _rpy_matrix(rpy: Sequence[float]) -> F64:
+def _rpy_matrix(rpy: Sequence[float] | F64) -> F64:
     """URDF roll-pitch-yaw (fixed X, Y, Z) -> rotation matrix Rz(y) Ry(p) Rx(r)."""
     r, p, y = (float(v) for v in rpy)
-    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    cr, sr, cp, sp, cy, sy = (
+        math.cos(r),
+        math.sin(r),
+        math.cos(p),
+        math.sin(p),
+        math.cos(y),
+        math.sin(y),
+    )
     return np.array(
         [
             [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
@@ -301,7 +329,8 @@ def _matrix_rpy(R: F64) -> F64:
 def _axis_matrix(axis: F64, angle: float) -> F64:
     a = axis / np.linalg.norm(axis)
     K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * (K @ K)
+    out: F64 = np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * (K @ K)
+    return out
 
 
 def _floats(text: str | None, default: Sequence[float]) -> F64:
@@ -384,7 +413,9 @@ class Robot:
         self.share_dir = share_dir()
         self.urdf_path = self.share_dir / ERD_PACKAGE / definition.urdf
         if not self.urdf_path.is_file():
-            raise RobotError(f"robot {self.name}: URDF {definition.urdf} not found under {ERD_PACKAGE}")
+            raise RobotError(
+                f"robot {self.name}: URDF {definition.urdf} not found under {ERD_PACKAGE}"
+            )
         self.urdf_text = self.urdf_path.read_text(encoding="utf-8")
         self._urdf_root = ET.fromstring(self.urdf_text)
         self._info = _urdf_info(self._urdf_root)
@@ -508,7 +539,10 @@ class Robot:
             for fname in (hand.wrist_frame, *hand.tip_frames.values()):
                 if fname not in frames:
                     raise RobotError(f"robot {self.name}: hand {hand.name}: no frame {fname!r}")
-            for label, arr in (("open_q_rad", hand.open_q_rad), ("closed_q_rad", hand.closed_q_rad)):
+            for label, arr in (
+                ("open_q_rad", hand.open_q_rad),
+                ("closed_q_rad", hand.closed_q_rad),
+            ):
                 if arr.size not in (0, len(hand.joint_names)):
                     raise RobotError(
                         f"robot {self.name}: hand {hand.name}: {label} has {arr.size} values for "
@@ -572,12 +606,10 @@ class Robot:
         joints = {j.get("name"): j for j in root.iter("joint")}
         for jname in self.definition.lock_joints:
             _lock_in_urdf(root, joints[jname], self.definition.lock_q_rad.get(jname, 0.0))
-        for old in root.findall("mujoco"):
-            root.remove(old)
+        for stale in root.findall("mujoco"):
+            root.remove(stale)
         mj = ET.Element("mujoco")
-        ET.SubElement(
-            mj, "compiler", fusestatic="false", discardvisual="false", strippath="false"
-        )
+        ET.SubElement(mj, "compiler", fusestatic="false", discardvisual="false", strippath="false")
         root.insert(0, mj)
         return ET.tostring(root, encoding="unicode")
 
@@ -701,7 +733,10 @@ class Robot:
                 j.type == mujoco.mjtJoint.mjJNT_FREE for j in body.joints
             )
             if free:
-                geom.contype, geom.conaffinity = COL_OBJECT, COL_STATIC | COL_OBJECT | COL_TORSO | COL_ARM
+                geom.contype, geom.conaffinity = (
+                    COL_OBJECT,
+                    COL_STATIC | COL_OBJECT | COL_TORSO | COL_ARM,
+                )
             else:
                 geom.contype, geom.conaffinity = COL_STATIC, COL_OBJECT | COL_ARM
         frame = spec.worldbody.add_frame()
@@ -767,6 +802,14 @@ def load_robot(name: str, sim_cfg: SimConfig | None = None) -> Robot:
     if not (folder / "robot.toml").is_file():
         raise _unknown(name)
     return Robot(parse_robot_toml(name, folder), sim_cfg)
+
+
+def load_robot_dir(folder: Path, sim_cfg: SimConfig | None = None) -> Robot:
+    """Load the robot defined by ``folder/robot.toml`` (a folder outside the package)."""
+    folder = Path(folder)
+    if not (folder / "robot.toml").is_file():
+        raise RobotError(f"{folder}: no robot.toml")
+    return Robot(parse_robot_toml(folder.name, folder), sim_cfg)
 
 
 def describe(robot: Robot) -> Mapping[str, Any]:

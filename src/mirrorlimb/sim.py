@@ -109,19 +109,22 @@ class Sim:
         """Advance physics by ``n_steps`` time steps of ``robot.physics_dt_s``."""
         if n_steps < 0:
             raise ValueError(f"n_steps = {n_steps}: must be >= 0")
-        mujoco.mj_step(self.model, self.data, nstep=n_steps) if n_steps else None
+        if n_steps:
+            mujoco.mj_step(self.model, self.data, nstep=n_steps)
 
     def q_rad(self, out: F64 | None = None) -> F64:
         """Measured joint positions, (n,) in ``robot.joint_names`` order."""
         if out is None:
-            return self.data.qpos[self._qadr]
+            q: F64 = self.data.qpos[self._qadr]
+            return q
         np.take(self.data.qpos, self._qadr, out=out)
         return out
 
     def qd_rad_s(self, out: F64 | None = None) -> F64:
         """Measured joint velocities, (n,)."""
         if out is None:
-            return self.data.qvel[self._dadr]
+            qd: F64 = self.data.qvel[self._dadr]
+            return qd
         np.take(self.data.qvel, self._dadr, out=out)
         return out
 
@@ -141,7 +144,9 @@ class Sim:
         """World pose of arm ``arm``'s EE site: (pos_m (3,), quat_xyzw (4,)), new arrays."""
         sid = self._ee_site.get(arm)
         if sid is None:
-            raise RobotError(f"robot {self.robot.name} has no arm {arm!r}; arms: {list(self._ee_site)}")
+            raise RobotError(
+                f"robot {self.robot.name} has no arm {arm!r}; arms: {list(self._ee_site)}"
+            )
         return self.site_pose(sid)
 
     def site_pose(self, site: int | str) -> tuple[F64, F64]:
@@ -154,14 +159,16 @@ class Sim:
 
     def site_position(self, name: str) -> F64:
         """World position of site ``name``, m (3,) (a copy)."""
-        return self.data.site_xpos[self._site_id(name)].copy()
+        pos: F64 = self.data.site_xpos[self._site_id(name)].copy()
+        return pos
 
     def body_position(self, name: str) -> F64:
         """World position of body ``name`` (e.g. a scene object), m (3,)."""
         bid = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, name)
         if bid < 0:
             raise RobotError(f"no body {name!r}")
-        return self.data.xpos[bid].copy()
+        pos: F64 = self.data.xpos[bid].copy()
+        return pos
 
     def contacts(self) -> list[tuple[str, str]]:
         """Body-name pairs of the active contacts (for tests and diagnostics)."""
@@ -195,7 +202,8 @@ class Sim:
             r = mujoco.Renderer(self.model, height=int(height), width=int(width))
             self._renderers[key] = r
         r.update_scene(self.data, camera=camera)
-        return r.render()
+        img: NDArray[np.uint8] = r.render()
+        return img
 
     def close(self) -> None:
         """Free the renderers (idempotent)."""
