@@ -52,6 +52,9 @@ _SEED_LIBRARY = 256
 _SEED_MARGIN = 0.05
 _SEED_RNG = 20260613
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+# At a converged tick, a posture step is still taken while it would move the arm by more than
+# this (squared 2-norm, rad^2).
+_POSTURE_SETTLED_RAD2 = 1e-8
 
 
 def _dposv(H: F64, b: F64) -> F64:
@@ -176,9 +179,9 @@ class _Arm:
         self.eye6 = np.eye(6)
         self.tmp6 = np.zeros(6)
         self.tmpn = np.zeros(n)
-        self.Hd = np.zeros((6, 6))
-        self.lo_d = np.zeros(n)
-        self.hi_d = np.zeros(n)
+        self.qn = np.zeros(n)
+        self.M = np.eye(3)
+        self.J_full = np.zeros((6, model.nv))
         self.z0 = np.zeros(n)
         self.over = np.zeros(n, dtype=bool)
         self.under = np.zeros(n, dtype=bool)
@@ -264,7 +267,7 @@ class ArmIK:
             sols[name] = self._solve_arm(arm, q, target)
         # Joints of other arms / non-arm joints pass through, made finite for pinocchio callers.
         out = q.copy()
-        if not np.all(np.isfinite(out)):
+        if not math.isfinite(float(out.sum())):
             bad = ~np.isfinite(out)
             out[bad] = np.clip(0.0, self._lo_model[bad], self._hi_model[bad])
         return IkResult(q_rad=out, arms=sols, solve_ns=time.perf_counter_ns() - t0)
@@ -287,29 +290,36 @@ class ArmIK:
         a.R_t[:] = matrix_from_xyzw(np.asarray(target.quat_xyzw, dtype=np.float64))
         q = np.array(q_rad, dtype=np.float64)
         self._evaluate(a, q, 1.0)
+        self._linearize(a, 1.0)
         return a.e.copy(), a.A.copy()
 
     # ------------------------------------------------------------------ internals
 
     def _evaluate(self, a: _Arm, q: F64, w_rot: float) -> tuple[float, float, float]:
-        """Fill a.e / a.A at ``q``; return (weighted squared error, pos err m, rot err rad)."""
-        J_full = pin.computeFrameJacobian(self.model, self.data, q, a.frame_id, _LWA)
-        A = a.A
-        np.take(J_full, a.v_idx, axis=1, out=A)
+        """Pose error at ``q`` into a.e (weighted); return (weighted cost, pos m, rot rad).
+
+        Also leaves the frame Jacobian and ``R_t R^T`` for :meth:`_linearize`.
+        """
+        a.J_full = pin.computeFrameJacobian(self.model, self.data, q, a.frame_id, _LWA)
         oMf = self.data.oMf[a.frame_id]
         e = a.e
         np.subtract(oMf.translation, a.p_t, out=e[:3])
-        M = a.R_t @ oMf.rotation.T  # R_t R^T
-        r = pin.log3(M)
-        # Rotation rows: de_rot/dq = Jlog3(R_t R^T) J_ang, with e_rot = -log3(R_t R^T).
-        np.matmul(pin.Jlog3(M), A[3:], out=a.J[3:])
+        np.matmul(a.R_t, oMf.rotation.T, out=a.M)  # R_t R^T
+        r = pin.log3(a.M)
         ex, ey, ez = e[0], e[1], e[2]
         rx, ry, rz = r[0], r[1], r[2]
         pos2 = float(ex * ex + ey * ey + ez * ez)
         rot2 = float(rx * rx + ry * ry + rz * rz)
         np.multiply(r, -w_rot, out=e[3:])
-        np.multiply(a.J[3:], w_rot, out=A[3:])
         return pos2 + w_rot * w_rot * rot2, math.sqrt(pos2), math.sqrt(rot2)
+
+    def _linearize(self, a: _Arm, w_rot: float) -> None:
+        """a.A = weighted de/dq (6, n) at the last evaluated q: [J_lin ; Jlog3(R_t R^T) J_ang]."""
+        A = a.A
+        np.take(a.J_full, a.v_idx, axis=1, out=A)
+        # e_rot = -log3(R_t R^T) moves by Jlog3(R_t R^T) J_ang dq
+        np.matmul(pin.Jlog3(a.M), A[3:], out=a.J[3:])
+        np.multiply(a.J[3:], w_rot, out=A[3:])
 
     def _converged(self, pos_err: float, rot_err: float) -> bool:
         return pos_err <= self.cfg.tolerance_m and (
@@ -317,17 +327,16 @@ class ArmIK:
         )
 
     def _step(self, a: _Arm, q_arm: F64, cost: float, posture: bool) -> None:
-        """One limit-aware damped step on ``q_arm`` (in place), clipped to the limits.
+        """One limit-aware damped step on ``q_arm`` (in place), inside the limits.
 
         Task: minimise |e + A dq|^2 + lambda |dq|^2 over the free joints; posture: the pull
         ``posture_weight (rest - q)`` minus its part in the row space of the free columns
-        (the damped null-space projection, with the same factorisation). A joint whose step
-        would cross a bound is fixed at the bound and the step is re-solved for the others.
+        (the damped null-space projection, with the same factorisation). The step's 2-norm is
+        capped at ``max_step_rad``. A joint whose step would cross a bound is fixed at the
+        bound and the step is re-solved for the others (at most n times).
         """
         cfg = self.cfg
         lam = cfg.damping + cost
-        np.subtract(a.lo, q_arm, out=a.lo_d)
-        np.subtract(a.hi, q_arm, out=a.hi_d)
         z = a.z
         if posture and cfg.posture_weight > 0.0:
             np.subtract(a.rest, q_arm, out=a.z0)
@@ -337,7 +346,9 @@ class ArmIK:
         z[:] = a.z0
         Am = a.A  # first pass: every joint free
         dq = a.dq
+        qn = a.qn
         rhs = a.rhs
+        max2 = cfg.max_step_rad * cfg.max_step_rad
         for k in range(a.n + 1):
             np.matmul(Am, Am.T, out=a.H)
             a.H.flat[::7] += lam
@@ -355,11 +366,12 @@ class ArmIK:
             dq += z
             if k > 0:
                 dq += a.fixed_dq
-            step = max(float(dq.max()), -float(dq.min()))
-            if step > cfg.max_step_rad:
-                dq *= cfg.max_step_rad / step
-            np.less(a.hi_d, dq, out=a.over)
-            np.less(dq, a.lo_d, out=a.under)
+            step2 = float(np.dot(dq, dq))
+            if step2 > max2:
+                dq *= math.sqrt(max2 / step2)
+            np.add(q_arm, dq, out=qn)
+            np.greater(qn, a.hi, out=a.over)
+            np.less(qn, a.lo, out=a.under)
             np.logical_or(a.over, a.under, out=a.hit)
             if not a.hit.any():
                 break
@@ -368,12 +380,15 @@ class ArmIK:
                 a.fixed_dq.fill(0.0)
                 Am = a.Am
             a.free[a.hit] = 0.0
-            np.copyto(a.fixed_dq, a.hi_d, where=a.over)
-            np.copyto(a.fixed_dq, a.lo_d, where=a.under)
+            np.subtract(a.hi, q_arm, out=a.tmpn)
+            np.copyto(a.fixed_dq, a.tmpn, where=a.over)
+            np.subtract(a.lo, q_arm, out=a.tmpn)
+            np.copyto(a.fixed_dq, a.tmpn, where=a.under)
             np.multiply(a.A, a.free, out=Am)
             np.multiply(a.z0, a.free, out=z)
-        q_arm += dq
-        np.clip(q_arm, a.lo, a.hi, out=q_arm)
+        # exact limits (the active set keeps qn inside up to rounding; the cap may not)
+        np.maximum(qn, a.lo, out=qn)
+        np.minimum(qn, a.hi, out=q_arm)
 
     def _descend(self, a: _Arm, q: F64, max_iter: int) -> tuple[bool, float, float, float, int]:
         """Iterate from ``q`` (model vector, arm part updated in place).
@@ -381,8 +396,9 @@ class ArmIK:
         Returns (converged, weighted cost, pos err, rot err, steps taken).
         """
         q_arm = a.q
-        q_arm[:] = q[a.q_idx]
+        np.take(q, a.q_idx, out=q_arm)
         w = self._w_rot
+        pw = self.cfg.posture_weight
         steps = 0
         cost, pos_err, rot_err = self._evaluate(a, q, w)
         while True:
@@ -391,11 +407,12 @@ class ArmIK:
                 break
             if conv:
                 # Converged: one more step only if the posture pull would still move the elbow.
-                if steps > 0 or self.cfg.posture_weight == 0.0:
+                if steps > 0 or pw == 0.0:
                     break
-                gap = float(np.max(np.abs(a.rest - q_arm))) * self.cfg.posture_weight
-                if gap < 0.1 * self.cfg.tolerance_rad:
+                np.subtract(a.rest, q_arm, out=a.tmpn)
+                if float(np.dot(a.tmpn, a.tmpn)) * pw * pw < _POSTURE_SETTLED_RAD2:
                     break
+            self._linearize(a, w)
             self._step(a, q_arm, cost, posture=True)
             q[a.q_idx] = q_arm
             steps += 1
@@ -439,10 +456,13 @@ class ArmIK:
             if not np.all(np.isfinite(cur)):
                 q[a.q_idx] = a.last_ok_q
             return ArmSolution(False, inf, inf, 0, False, True)
-        cur = q[a.q_idx]
-        if not np.all(np.isfinite(cur)):
-            cur = a.last_ok_q.copy()
-        q[a.q_idx] = np.clip(cur, a.lo, a.hi)
+        cur = a.tmpn
+        np.take(q, a.q_idx, out=cur)
+        if not math.isfinite(float(cur.sum())):
+            cur[:] = a.last_ok_q
+        np.maximum(cur, a.lo, out=cur)
+        np.minimum(cur, a.hi, out=cur)
+        q[a.q_idx] = cur
 
         conv, cost, pos_err, rot_err, steps = self._descend(a, q, cfg.max_iterations)
         restarted = False
@@ -465,7 +485,7 @@ class ArmIK:
                 a.exhausted = False
                 a.seed_cursor = 0
         if conv:
-            a.last_ok_q[:] = q[a.q_idx]
+            np.take(q, a.q_idx, out=a.last_ok_q)
         return ArmSolution(conv, pos_err, rot_err, steps, restarted, False)
 
     def _order_seeds(self, a: _Arm) -> None:
