@@ -33,7 +33,7 @@ from typing import NamedTuple
 
 import numpy as np
 import pinocchio as pin
-import scipy.linalg.lapack
+import scipy.linalg.lapack  # type: ignore[import-untyped]
 
 from mirrorlimb.config import RetargetConfig
 from mirrorlimb.errors import RobotError
@@ -173,7 +173,9 @@ class DexRetargeter:
 
     def __init__(self, model: pin.Model, hand: HandSpec, cfg: RetargetConfig) -> None:
         if hand.kind != "dex3":
-            raise RobotError(f"hand {hand.name}: DexRetargeter needs kind 'dex3', got {hand.kind!r}")
+            raise RobotError(
+                f"hand {hand.name}: DexRetargeter needs kind 'dex3', got {hand.kind!r}"
+            )
         missing = [f for f in FINGERS if f not in hand.tip_frames]
         if missing:
             raise RobotError(f"hand {hand.name}: tip_frames lacks {missing} (needs {FINGERS})")
@@ -304,7 +306,9 @@ class DexRetargeter:
         hand_ids = set(_hand_joint_ids(model, hand))
         wrist_joint = int(model.frames[_frame_id(model, hand, hand.wrist_frame)].parentJoint)
         if wrist_joint in hand_ids:
-            raise RobotError(f"hand {hand.name}: wrist frame {hand.wrist_frame!r} moves with a finger")
+            raise RobotError(
+                f"hand {hand.name}: wrist frame {hand.wrist_frame!r} moves with a finger"
+            )
         for finger in FINGERS:
             j = int(model.frames[_frame_id(model, hand, hand.tip_frames[finger])].parentJoint)
             while j != wrist_joint:
@@ -628,7 +632,14 @@ class GripperMapper:
         if not math.isfinite(d):
             return math.nan
         c = self.cfg
-        return min(max((d - c.gripper_closed_pinch_m) / (c.gripper_open_pinch_m - c.gripper_closed_pinch_m), 0.0), 1.0)
+        return min(
+            max(
+                (d - c.gripper_closed_pinch_m)
+                / (c.gripper_open_pinch_m - c.gripper_closed_pinch_m),
+                0.0,
+            ),
+            1.0,
+        )
 
     def from_pinch(self, joint_positions_m: F64) -> F64:
         """Joint targets (n,) from a tracked hand (26, 3) in metres; monotonic in the pinch.
