@@ -8,6 +8,8 @@ never leaves here.
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -19,6 +21,24 @@ try:
     import mujoco
 except ImportError as exc:  # pragma: no cover - mujoco is a hard dependency
     raise RobotError("the mujoco package is required for simulation") from exc
+
+
+def _ensure_headless_gl() -> None:
+    """Use EGL for offscreen rendering when there is no display and MUJOCO_GL is unset.
+
+    MuJoCo picks its GL backend when first imported; if that happened before
+    :mod:`mirrorlimb.robots` could set ``MUJOCO_GL=egl`` it chose GLFW, which aborts without a
+    display. An explicit MUJOCO_GL is always respected.
+    """
+    if os.environ.get("DISPLAY") or os.environ.get("MUJOCO_GL", "egl") != "egl":
+        return
+    from mujoco.rendering.classic import gl_context
+
+    current = getattr(gl_context, "GLContext", None)
+    if current is not None and "egl" not in getattr(current, "__module__", ""):
+        from mujoco.egl import GLContext
+
+        gl_context.GLContext = GLContext
 
 
 class Sim:
@@ -199,6 +219,7 @@ class Sim:
             # The offscreen buffer must hold the largest image asked for.
             vis.offwidth = max(int(vis.offwidth), int(width))
             vis.offheight = max(int(vis.offheight), int(height))
+            _ensure_headless_gl()
             r = mujoco.Renderer(self.model, height=int(height), width=int(width))
             self._renderers[key] = r
         r.update_scene(self.data, camera=camera)

@@ -8,7 +8,9 @@ from mirrorlimb.robots import parse_robot_toml, robot_defs_dir, robot_names
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--joints", action="store_true", help="also list each arm's and hand's joints")
+    parser.add_argument(
+        "--joints", action="store_true", help="also list each arm's and hand's joints"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
