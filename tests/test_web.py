@@ -20,7 +20,7 @@ from mirrorlimb.config import ServerConfig
 from mirrorlimb.schema import OPENXR_JOINT_NAMES, WEBXR_JOINT_NAMES
 from mirrorlimb.transport import tls
 from mirrorlimb.transport.streams import InputHub
-from mirrorlimb.transport.web import WebServer
+from mirrorlimb.transport.web import WebServer, ingest_payload
 
 TOKEN = "test-token-0123456789"
 IDENTITY = [0.0, 0.0, 0.0, 1.0]
@@ -230,7 +230,6 @@ BAD_HANDLE_FRAMES: list[tuple[str, Any, str]] = [
         "bad_handedness",
     ),
     ("oversized", json.dumps({**handle_frame(2), "pad": "x" * 70_000}), "too_large"),
-    ("stale seq", handle_frame(1), "stale"),
 ]
 BAD_HAND_FRAMES: list[tuple[str, Any, str]] = [
     ("24 joints", hand_frame(2, n_joints=24), "bad_length"),
@@ -285,6 +284,8 @@ async def test_second_client_observes_until_the_controller_leaves(
     make_server: MakeServer, clients: Callable[[], Client]
 ) -> None:
     hub = InputHub()
+    raw: list[tuple[str, int, bytes | str]] = []
+    hub.raw_sink = lambda source, t, payload: raw.append((source, t, payload))
     server = await make_server(hub)
     first, second = clients(), clients()
     await first.connect(server.port)
@@ -294,6 +295,7 @@ async def test_second_client_observes_until_the_controller_leaves(
     await second.sio.emit("controller-data", handle_frame(1))
     await wait_until(lambda: hub.stats["webxr_handle"].drops.get("not_controller") == 1)
     assert hub.handle["right"].get() is None
+    assert raw == []  # an observer's data is not input: not recorded either
     await first.sio.disconnect()
     await wait_until(lambda: second.roles == ["observer", "controller"])
     await second.sio.emit("controller-data", handle_frame(2))
@@ -469,3 +471,38 @@ def test_url_brackets_ipv6(cert: tls.CertInfo) -> Iterator[None] | None:
     assert server.url("192.168.1.5") == "https://192.168.1.5:8443/?token=abc"
     assert server.url("fd00::2") == "https://[fd00::2]:8443/?token=abc"
     return None
+
+
+async def test_replaying_the_raw_payloads_reproduces_the_hub(
+    make_server: MakeServer, clients: Callable[[], Client]
+) -> None:
+    hub = InputHub()
+    raw: list[tuple[str, int, bytes | str]] = []
+    hub.raw_sink = lambda source, t, payload: raw.append((source, t, payload))
+    server = await make_server(hub)
+    c = clients()
+    await c.connect(server.port)
+    sent = 0
+    for seq in range(1, 6):
+        await c.sio.emit("controller-data", handle_frame(seq, pos=[0.01 * seq, 1.0, -0.3]))
+        await c.sio.emit("hand-data", hand_frame(seq) if seq != 3 else hand_frame(seq, 24))
+        sent += 2
+    await c.sio.emit("controller-data", "{broken")
+    sent += 1
+    await wait_until(lambda: len(raw) == sent)
+    await wait_until(
+        lambda: hub.stats["webxr_handle"].frames == 5 and hub.stats["webxr_hand"].frames == 4
+    )
+    replayed = InputHub()
+    accepted = [ingest_payload(replayed, source, payload, t) for source, t, payload in raw]
+    assert sum(accepted) == 9
+    for name in ("webxr_handle", "webxr_hand"):
+        assert replayed.stats[name].frames == hub.stats[name].frames
+        assert replayed.stats[name].drops == hub.stats[name].drops
+    live, again = hub.handle["right"].get(), replayed.handle["right"].get()
+    assert live is not None and again is not None
+    assert again.seq == live.seq == 5 and again.recv_ns == live.recv_ns
+    np.testing.assert_array_equal(again.frame.pose.position, live.frame.pose.position)
+    live_hand, hand_again = hub.hand["left"].get(), replayed.hand["left"].get()
+    assert live_hand is not None and hand_again is not None
+    np.testing.assert_array_equal(hand_again.frame.joint_positions, live_hand.frame.joint_positions)

@@ -15,13 +15,15 @@ Every Socket.IO connection and API call carries the daemon's token (``auth={"tok
 ``Authorization: Bearer T`` or ``?token=T``), compared in constant time. Browser origins other
 than the server's own (``https://<certificate name or address>:<port>``) are refused.
 
-Input path, per message: raw payload to :meth:`InputHub.raw`; then the checks, each failure
-counted in the stream's :class:`StreamStats` under its reason and dropped: ``not_controller``
-(only one client controls at a time, the others observe), ``rate_limited`` (per client and
-event, a token bucket at ``max_rate_hz``), ``too_large`` (``max_message_bytes``), the decoder's
-reasons (:mod:`mirrorlimb.schema`), ``stale`` (sequence number not increasing). Accepted frames
-are converted to the robot frame and put per side into the hub's latest slots. Nothing raised
-by bad input leaves a handler.
+Input path, per message: first the connection-level checks, ``not_controller`` (only one
+client controls at a time, the others observe) and ``rate_limited`` (per client and event, a
+token bucket at ``max_rate_hz``); a message passing them goes as received to
+:meth:`InputHub.raw` (the recorder: replay re-injects exactly these through
+:func:`ingest_payload`, and decoding is deterministic, so it reproduces every accept and drop);
+then ``too_large`` (``max_message_bytes``) and the decoder's reasons (:mod:`mirrorlimb.schema`).
+Each failure is counted in the stream's :class:`StreamStats` under its reason and dropped.
+Accepted frames are converted to the robot frame and put per side into the hub's latest
+slots. Nothing raised by bad input leaves a handler.
 
 The newest frames are also written as ``latest_handle.json`` / ``latest_hand.json`` (robot
 frame, paper schema) by a background task at most ``latest_file_hz`` times per second, in a
@@ -94,7 +96,7 @@ class _Bucket:
 class _Client:
     """Per-connection state: role, rate buckets and the last accepted sequence numbers."""
 
-    __slots__ = ("buckets", "connected_ns", "last_seq", "sid")
+    __slots__ = ("buckets", "connected_ns", "sid")
 
     def __init__(self, sid: str, now_ns: int, burst: float) -> None:
         self.sid = sid
@@ -103,7 +105,6 @@ class _Client:
             EVENT_HANDLE: _Bucket(burst, now_ns),
             EVENT_HAND: _Bucket(burst, now_ns),
         }
-        self.last_seq: dict[str, int] = {}
 
 
 def _format_host(host: str) -> str:
@@ -530,13 +531,6 @@ class WebServer:
         self.hub.stats[stream].dropped(reason)
         self._rlog.warning(reason, now_ns, "%s frame from %s dropped: %s", stream, sid, message)
 
-    def _check_seq(self, client: _Client, event: str, seq: int) -> bool:
-        last = client.last_seq.get(event)
-        if last is not None and seq <= last:
-            return False
-        client.last_seq[event] = seq
-        return True
-
     async def _sio_handle(self, sid: str, data: Any = None) -> None:
         self.handle_payload(sid, EVENT_HANDLE, data, self._clock_ns())
 
@@ -547,15 +541,11 @@ class WebServer:
         """Process one Socket.IO message of ``event``; True when it reached the hub."""
         source, stream = _EVENTS[event]
         try:
+            if self._admit(sid, event, stream, now_ns) is None:
+                return False
             payload = self._wire(data)
             self.hub.raw(source, now_ns, payload)
-            client = self._admit(sid, event, stream, now_ns)
-            if client is None:
-                return False
             robot = decode_payload(source, payload, self.cfg.max_message_bytes)
-            if not self._check_seq(client, event, robot.seq):
-                self._drop(stream, "stale", now_ns, sid, f"seq {robot.seq} not increasing")
-                return False
         except ProtocolError as exc:
             self._drop(stream, exc.reason, now_ns, sid, str(exc))
             return False
@@ -611,8 +601,8 @@ def ingest_payload(
 ) -> bool:
     """Decode one recorded wire payload and put it into ``hub`` (replay's entry point).
 
-    No controller, rate or sequence checks (those were applied live); a bad payload is counted
-    under its reason and dropped. True when it reached the slots.
+    No controller or rate checks (payloads failing those were never recorded); a bad payload
+    is counted under its reason and dropped, as it was live. True when it reached the slots.
     """
     stream = STREAM_HANDLE if source == SOURCE_HANDLE else STREAM_HAND
     try:
