@@ -5,6 +5,7 @@ from __future__ import annotations
 import errno
 import json
 import logging
+import math
 import os
 import signal
 import subprocess
@@ -13,8 +14,9 @@ import textwrap
 import threading
 import time
 from collections.abc import Callable, Iterator
+from functools import partial
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, NamedTuple
 
 import jsonschema  # type: ignore[import-untyped]
 import numpy as np
@@ -79,15 +81,42 @@ def _hand_frame(seq: int) -> HandFrame:
     return HandFrame(timestamp=1_765_000_000_000 + seq, data=(hand,), seq=seq)
 
 
-def _gate(arm: str, accepted: bool, failed: tuple[str, ...] = ()) -> dict[str, Any]:
-    names = ("l1_jitter_raw", "l2_jitter_ik", "l3_jump_raw", "l4_jump_ik")
-    return {
+LAYERS = ("l1", "jump_pos", "l3", "l2", "l4")
+
+
+def _gate(arm: str, failed: tuple[str, ...] = (), reason: str = "") -> dict[str, Any]:
+    """A /gate message shaped like gate.GateDecision.to_dict() + arm."""
+    msg: dict[str, Any] = {
         "arm": arm,
-        "accepted": accepted,
-        "layers": [
-            {"name": n, "passed": n not in failed, "value": 0.01, "threshold": 0.001} for n in names
-        ],
+        "t_ns": 1,
+        "execute": not failed,
+        "reason": reason or ("executed" if not failed else "deadband"),
+        "phi": [0.1, None],
+        "fresh": True,
+        "finite": True,
+        "l1_disp_m": 0.01,
+        "l1_rot_rad": None,
     }
+    for layer in LAYERS:
+        msg[f"{layer}_pass"] = layer not in failed
+    return msg
+
+
+class FakeSolution(NamedTuple):
+    converged: bool
+    pos_err_m: float
+    rot_err_rad: float
+    iterations: int
+    restarted: bool
+    held: bool
+
+
+class FakeIkResult(NamedTuple):
+    """Same fields as ik.IkResult (whose module needs Pinocchio)."""
+
+    q_rad: np.ndarray
+    arms: dict[str, FakeSolution]
+    solve_ns: int
 
 
 def _one_of_each(t_ns: int) -> list[tuple[str, Any, dict[str, Any]]]:
@@ -96,18 +125,24 @@ def _one_of_each(t_ns: int) -> list[tuple[str, Any, dict[str, Any]]]:
     from mirrorlimb.schema import encode_hand_frame, encode_handle_frame
 
     dicts: list[tuple[str, dict[str, Any]]] = [
-        ("/gate", _gate("left", False, ("l3_jump_raw",))),
+        ("/gate", _gate("left", ("l3",), "theta_jump")),
         ("/target/left", ms.pose_in_frame(t_ns, "world", (0.3, 0.2, 1.0), (0, 0, 0, 1))),
         ("/target/right", ms.pose_in_frame(t_ns, "world", (0.3, -0.2, 1.0), (0, 0, 0.6, 0.8))),
         (
             "/ik",
             {
-                "arm": "left",
                 "q": [0.1, -0.2],
-                "residual": 1e-5,
-                "iterations": 4,
                 "solve_time_ms": 0.31,
-                "converged": True,
+                "arms": {
+                    "left": {
+                        "converged": True,
+                        "pos_err_m": 1e-5,
+                        "rot_err_rad": None,
+                        "iterations": 4,
+                        "restarted": False,
+                        "held": False,
+                    }
+                },
             },
         ),
         ("/command/joints", {"position": [0.1, 0.2], "velocity": [0.0, 0.0]}),
@@ -220,21 +255,66 @@ def test_log_times_are_monotonic_per_channel_and_clamps_are_counted(rec: Recorde
         assert ts == sorted(ts)
 
 
-def test_numpy_values_and_unserialisable_messages(rec: Recorder) -> None:
+def test_message_forms_nonfinite_and_unserialisable(rec: Recorder) -> None:
     path = rec.start()
-    assert rec.write(
-        "/state/joints", 1, {"position": np.array([0.5, -0.5]), "velocity": [np.float32(2)]}
+    arr = np.array([0.5, -0.5])
+    assert rec.write("/state/joints", 1, {"position": arr, "velocity": [np.float32(2)]})
+    assert rec.write("/metrics", 2, {"input_age_ms": float("nan"), "ok_ms": 1.0})
+    ik = FakeIkResult(
+        q_rad=np.array([0.25, np.inf]),
+        arms={"left": FakeSolution(False, math.inf, math.inf, 9, True, True)},
+        solve_ns=1_500_000,
     )
-    assert rec.write("/metrics", 2, {"bad_ms": float("nan")})  # queued; JSON forbids NaN
-    assert rec.write("/metrics", 3, {"obj": object()})
-    assert not rec.write("/not/a/topic", 4, {})
+    assert rec.write("/ik", 3, partial(ms.ik_message, ik))  # deferred builder
+    assert rec.write("/command/joints", 4, lambda: {"position": [1.0]})
+    assert rec.write("/metrics", 5, {"obj": object()})  # unserialisable: dropped
+    assert rec.write("/metrics", 6, lambda: 1 / 0)  # a failing builder: dropped
+    assert not rec.write("/not/a/topic", 7, {})
     rec.stop()
     st = rec.stats()
     assert st["dropped_unserialisable"] == {"/metrics": 2}
     assert st["dropped_unknown_topic"] == {"/not/a/topic": 1}
-    assert list(read_episode(path)) == [
-        ("/state/joints", 1, {"position": [0.5, -0.5], "velocity": [2.0]})
+    assert st["nonfinite_to_null"] == {"/metrics": 1}  # ik_message already made inf null
+    got = list(read_episode(path))
+    assert got == [
+        ("/state/joints", 1, {"position": [0.5, -0.5], "velocity": [2.0]}),
+        ("/metrics", 2, {"input_age_ms": None, "ok_ms": 1.0}),
+        (
+            "/ik",
+            3,
+            {
+                "q": [0.25, None],
+                "solve_time_ms": 1.5,
+                "arms": {
+                    "left": {
+                        "converged": False,
+                        "pos_err_m": None,
+                        "rot_err_rad": None,
+                        "iterations": 9,
+                        "restarted": True,
+                        "held": True,
+                    }
+                },
+            },
+        ),
+        ("/command/joints", 4, {"position": [1.0]}),
     ]
+    for topic, _, msg in got:
+        jsonschema.validate(msg, ms.schema_for(topic))
+
+
+def test_gate_message_from_a_real_gate_decision() -> None:
+    from mirrorlimb.gate import GateDecision
+
+    names = GateDecision._fields
+    values: dict[str, Any] = {n: None for n in names}
+    values.update(t_ns=5, execute=False, reason="ik_jump", phi=np.array([0.1, np.nan]))
+    values.update({n: 0.0 for n in names if n.endswith(("_m", "_rad"))})
+    values.update(fresh=True, anchored=False, ramping=False, recovery_count=0, ik_rejects=1)
+    values.update(l1_pass=True, l4_pass=False, finite=True)
+    msg = ms.gate_message("right", GateDecision(**values))
+    assert msg["arm"] == "right" and msg["phi"] == [0.1, None]
+    jsonschema.validate(msg, ms.GATE)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -512,10 +592,14 @@ def _small_episode(rec: Recorder) -> Path:
     path = rec.start()
     for k in range(100):
         t = 1_000_000_000 + k * 10_000_000
-        failed: tuple[str, ...] = ("l1_jitter_raw",) if k % 10 == 0 else ()
-        failed += ("l4_jump_ik",) if k % 25 == 0 else ()
-        rec.write("/gate", t, _gate("left", not failed, failed))
-        rec.write("/ik", t, {"arm": "left", "q": [0.0], "iterations": 2, "solve_time_ms": 0.5})
+        failed: tuple[str, ...] = ("l1",) if k % 10 == 0 else ()
+        failed += ("l4",) if k % 25 == 0 else ()
+        reason = "no_sample" if k % 50 == 1 else ""
+        msg = _gate("left", failed, reason)
+        if reason:  # a hold without input: no layer evaluated, none failed
+            msg.update(execute=False, **{f"{layer}_pass": None for layer in LAYERS})
+        rec.write("/gate", t, msg)
+        rec.write("/ik", t, {"q": [0.0], "solve_time_ms": 0.5})
         rec.write("/metrics", t, {"tick_duration_ms": 1.0, "input_to_command_ms": 10.0 + k % 3})
     rec.stop()
     return path
@@ -529,14 +613,18 @@ def test_info_prints_duration_topics_gate_layers_latency(
     out = capsys.readouterr().out
     assert "complete" in out and "duration  0.990 s" in out and "robot     g1_dex" in out
     assert "/gate" in out and "/ik" in out and "100.0" in out  # 100 messages at 100 Hz
-    assert "100 decisions, 88 accepted, 12 rejected" in out
-    assert "l1_jitter_raw" in out and "l4_jump_ik" in out
+    # k % 10 == 0 or k % 25 == 0: 12 frames rejected; k in (1, 51): 2 holds without input.
+    assert "100 decisions, 86 executed, 14 held, 12 rejected by a layer" in out
+    assert "l1 failed" in out and "l4 failed" in out and "no_sample 2" in out
     assert "metrics.input_to_command_ms" in out and "ik.solve_time_ms" in out
 
     s = summarize(path)
-    assert s["gate"]["rejected_by_layer"] == {"l1_jitter_raw": 10, "l4_jump_ik": 4}
+    assert s["gate"]["rejected_by_layer"] == {"l1": 10, "l4": 4}
+    assert s["gate"]["by_reason"] == {"deadband": 12, "executed": 86, "no_sample": 2}
+    assert s["gate"]["by_arm"] == {"left": {"decisions": 100, "executed": 86, "rejected": 12}}
     assert s["topics"]["/gate"]["count"] == 100
     assert s["latency_ms"]["metrics.input_to_command_ms"]["max"] == 12.0
+    assert s["latency_ms"]["ik.solve_time_ms"]["p50"] == 0.5
 
     assert cli.main(["info", "--json", str(path)]) == 0
     assert json.loads(capsys.readouterr().out)["gate"]["rejected"] == 12

@@ -17,6 +17,7 @@ log time in ns; positions are metres, quaternions ``{x, y, z, w}``.
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Mapping, Sequence
 from typing import Any, Final
 
@@ -184,62 +185,95 @@ HAND_FRAME: Final[JsonSchema] = {
     },
     "required": ["timestamp", "seq", "data"],
 }
+_OPT_NUM: Final[JsonSchema] = {"type": ["number", "null"]}
+_OPT_BOOL: Final[JsonSchema] = {"type": ["boolean", "null"]}
 GATE: Final[JsonSchema] = {
     "type": "object",
     "title": "mirrorlimb.GateDecision",
-    "description": "One arm's gate decision for one tick, with every layer's value.",
+    "description": (
+        "One arm's gate decision for one tick with every layer's value (gate.GateDecision "
+        "+ arm). A layer not evaluated has value null and *_pass null."
+    ),
     "properties": {
-        "arm": {"type": "string", "enum": ["left", "right"]},
-        "accepted": {"type": "boolean", "description": "E_t: all layers passed"},
-        "layers": {
-            "type": "array",
-            "items": {
-                "type": "object",
-                "properties": {
-                    "name": _STR,
-                    "passed": {"type": "boolean"},
-                    "value": {"type": ["number", "null"]},
-                    "threshold": {"type": ["number", "null"]},
-                },
-                "required": ["name", "passed"],
-            },
-        },
+        "arm": {"type": "string"},
+        "t_ns": _INT,
+        "execute": {"type": "boolean", "description": "E_t: the frame is executed"},
+        "reason": {"type": "string", "description": "the layer (or state) that decided"},
+        "phi": {"type": "array", "items": _OPT_NUM, "description": "joint command, rad"},
+        "fresh": {"type": "boolean"},
+        "finite": _OPT_BOOL,
+        "l1_disp_m": _OPT_NUM,
+        "l1_rot_rad": _OPT_NUM,
+        "l1_pass": _OPT_BOOL,
+        "jump_pos_m": _OPT_NUM,
+        "jump_pos_pass": _OPT_BOOL,
+        "l3_theta_jump_rad": _OPT_NUM,
+        "l3_pass": _OPT_BOOL,
+        "l2_target_disp_m": _OPT_NUM,
+        "l2_target_rot_rad": _OPT_NUM,
+        "l2_phi_step_rad": _OPT_NUM,
+        "l2_pass": _OPT_BOOL,
+        "l4_phi_jump_rad": _OPT_NUM,
+        "l4_pass": _OPT_BOOL,
+        "anchored": {"type": "boolean"},
+        "recovery_count": _INT,
+        "ramping": {"type": "boolean"},
+        "ik_rejects": _INT,
     },
-    "required": ["arm", "accepted", "layers"],
+    "required": ["arm", "execute", "reason"],
+}
+IK_ARM: Final[JsonSchema] = {
+    "type": "object",
+    "properties": {
+        "converged": {"type": "boolean"},
+        "pos_err_m": _OPT_NUM,
+        "rot_err_rad": _OPT_NUM,
+        "iterations": {"type": "integer", "minimum": 0},
+        "restarted": {"type": "boolean"},
+        "held": {"type": "boolean"},
+    },
+    "required": ["converged", "iterations"],
 }
 IK: Final[JsonSchema] = {
     "type": "object",
     "title": "mirrorlimb.IkSolution",
-    "description": "One arm's IK solve: joint solution (rad), residual, iterations, solve time.",
+    "description": (
+        "One IK solve: model configuration q (rad), solve time, and per arm the residuals "
+        "(null when not finite), iterations and flags."
+    ),
     "properties": {
-        "arm": _STR,
-        "q": _NUMS,
-        "residual": _NUM,
-        "iterations": {"type": "integer", "minimum": 0},
+        "q": {"type": "array", "items": _OPT_NUM},
         "solve_time_ms": {"type": "number", "minimum": 0},
-        "converged": {"type": "boolean"},
+        "arms": {"type": "object", "additionalProperties": IK_ARM},
     },
-    "required": ["arm", "q", "iterations", "solve_time_ms"],
+    "required": ["q", "solve_time_ms"],
 }
+_OPT_NUMS: Final[JsonSchema] = {"type": "array", "items": _OPT_NUM}
 JOINTS: Final[JsonSchema] = {
     "type": "object",
     "title": "mirrorlimb.JointState",
-    "description": "Joint positions (rad or m) and velocities; names once or in metadata.",
+    "description": (
+        "Joint positions (rad or m) and velocities; names once or in metadata; "
+        "null where a value was not finite."
+    ),
     "properties": {
         "names": {"type": "array", "items": _STR},
-        "position": _NUMS,
-        "velocity": _NUMS,
+        "position": _OPT_NUMS,
+        "velocity": _OPT_NUMS,
     },
     "required": ["position"],
 }
 METRICS: Final[JsonSchema] = {
     "type": "object",
     "title": "mirrorlimb.Metrics",
-    "description": "Per-tick metrics; every *_ms number is summarised by `mirrorlimb info`.",
+    "description": (
+        "Per-tick metrics; every *_ms number is summarised by `mirrorlimb info`; "
+        "null where a value was not finite (e.g. no input yet)."
+    ),
     "properties": {
-        "tick_duration_ms": _NUM,
-        "input_age_ms": _NUM,
-        "input_to_command_ms": _NUM,
+        "tick_duration_ms": _OPT_NUM,
+        "input_age_ms": _OPT_NUM,
+        "input_to_command_ms": _OPT_NUM,
     },
     "additionalProperties": {"type": ["number", "integer", "boolean", "string", "null"]},
 }
@@ -336,3 +370,29 @@ def frame_transforms(
 ) -> dict[str, Any]:
     """``foxglove.FrameTransforms`` from ``(parent, child, pos_m (3,), quat_xyzw (4,))`` rows."""
     return {"transforms": [frame_transform(t_ns, *row) for row in transforms]}
+
+
+def _finite_or_none(v: Any) -> Any:
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def gate_message(arm: str, decision: Any) -> dict[str, Any]:
+    """``/gate`` message from a ``gate.GateDecision`` (anything with ``to_dict()``)."""
+    out: dict[str, Any] = {"arm": arm}
+    out.update(decision.to_dict())
+    return out
+
+
+def ik_message(result: Any) -> dict[str, Any]:
+    """``/ik`` message from an ``ik.IkResult`` (``q_rad``, ``arms``, ``solve_ns``).
+
+    Non-finite residuals (a held arm reports ``inf``) become null: JSON has no infinity.
+    """
+    q = [_finite_or_none(float(v)) for v in result.q_rad]
+    arms = {
+        name: {k: _finite_or_none(v) for k, v in sol._asdict().items()}
+        for name, sol in result.arms.items()
+    }
+    return {"q": q, "solve_time_ms": result.solve_ns / 1e6, "arms": arms}

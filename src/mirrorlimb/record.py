@@ -47,6 +47,7 @@ from mirrorlimb import mcap_schemas
 from mirrorlimb.config import RecordConfig
 from mirrorlimb.errors import RecordingError
 from mirrorlimb.schema import HandFrame, HandleFrame, encode_hand_frame, encode_handle_frame
+from mirrorlimb.transport.streams import RateLimitedLog
 
 log = logging.getLogger(__name__)
 
@@ -82,8 +83,11 @@ def _json_default(obj: Any) -> Any:
         return obj.item()
     if isinstance(obj, (bytes, bytearray, memoryview)):
         return base64.b64encode(bytes(obj)).decode("ascii")
-    if isinstance(obj, (tuple, set, frozenset)):
+    if isinstance(obj, (set, frozenset)):
         return list(obj)
+    to_dict = getattr(obj, "to_dict", None)
+    if callable(to_dict):
+        return to_dict()
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
         return dataclasses.asdict(obj)
     raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
@@ -92,28 +96,54 @@ def _json_default(obj: Any) -> Any:
 _ENCODER = json.JSONEncoder(separators=(",", ":"), allow_nan=False, default=_json_default)
 
 
-def _encode(topic: str, kind: int, log_time_ns: int, a: Any, b: Any) -> bytes:
-    """Serialise one queue item to the JSON bytes of its MCAP message (writer thread)."""
+def _nonfinite_to_none(obj: Any) -> Any:
+    """A copy of a JSON-ready tree with NaN/inf floats (and numpy values) made JSON-valid."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _nonfinite_to_none(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_nonfinite_to_none(v) for v in obj]
+    if isinstance(obj, (np.ndarray, np.generic)):
+        return _nonfinite_to_none(obj.tolist())
+    return obj
+
+
+def _message_object(kind: int, log_time_ns: int, a: Any, b: Any) -> Any:
+    """The JSON-ready object of one queue item (writer thread)."""
     if kind == _RAW:
         if isinstance(a, str):
-            msg: Any = {"source": b, "recv_ns": log_time_ns, "encoding": "json", "payload": a}
-        else:
-            text = base64.b64encode(bytes(a)).decode("ascii")
-            msg = {"source": b, "recv_ns": log_time_ns, "encoding": "base64", "payload": text}
-    elif kind == _IMAGE:
-        msg = {
+            return {"source": b, "recv_ns": log_time_ns, "encoding": "json", "payload": a}
+        text = base64.b64encode(bytes(a)).decode("ascii")
+        return {"source": b, "recv_ns": log_time_ns, "encoding": "base64", "payload": text}
+    if kind == _IMAGE:
+        return {
             "timestamp": mcap_schemas.stamp(log_time_ns),
             "frame_id": b,
             "data": base64.b64encode(bytes(a)).decode("ascii"),
             "format": "jpeg",
         }
-    elif isinstance(a, HandleFrame):
-        msg = encode_handle_frame(a)
-    elif isinstance(a, HandFrame):
-        msg = encode_hand_frame(a)
-    else:
-        msg = a
-    return _ENCODER.encode(msg).encode()
+    if isinstance(a, HandleFrame):
+        return encode_handle_frame(a)
+    if isinstance(a, HandFrame):
+        return encode_hand_frame(a)
+    if callable(a):  # a deferred builder: called here, off the control thread
+        a = a()
+    to_dict = getattr(a, "to_dict", None)
+    if callable(to_dict):
+        return to_dict()
+    if isinstance(a, tuple) and hasattr(a, "_asdict"):  # a NamedTuple
+        return a._asdict()
+    return a
+
+
+def _encode(kind: int, log_time_ns: int, a: Any, b: Any) -> tuple[bytes, bool]:
+    """JSON bytes of one queue item, and whether non-finite numbers were turned into null."""
+    msg = _message_object(kind, log_time_ns, a, b)
+    try:
+        return _ENCODER.encode(msg).encode(), False
+    except ValueError:  # NaN or infinity, which JSON cannot hold
+        return _ENCODER.encode(_nonfinite_to_none(msg)).encode(), True
 
 
 def episode_name(robot: str, wall_ns: int, index: int) -> str:
@@ -186,6 +216,7 @@ class Recorder:
         self._accepting = False  # producer fast-path flag
         self._failed = False
         self._lifecycle = threading.Lock()
+        self._bad_log = RateLimitedLog(log)
         self._stats_lock = threading.Lock()
         self._thread: threading.Thread | None = None
         self._episode: _Episode | None = None
@@ -197,7 +228,12 @@ class Recorder:
     # producer side: cheap, never blocks, never raises
 
     def write(self, topic: str, log_time_ns: int, message: Any) -> bool:
-        """Queue ``message`` (a JSON-ready dict, or a HandleFrame/HandFrame) on ``topic``.
+        """Queue ``message`` on ``topic``; it is serialised later on the writer thread.
+
+        ``message`` is a JSON-ready dict (numpy arrays and scalars allowed), a HandleFrame or
+        HandFrame, an object with ``to_dict()`` or a NamedTuple, or a zero-argument callable
+        returning one of those (a deferred builder, e.g. ``partial(gate_message, "left", d)``).
+        NaN/inf become null (counted in ``nonfinite_to_null``).
 
         ``log_time_ns`` must not decrease per topic (a decrease is clamped and counted).
         Returns False when the message is not recorded: not recording (``idle_writes``), queue
@@ -402,6 +438,7 @@ class Recorder:
             self._dropped_unknown: dict[str, int] = {}
             self._dropped_unserialisable: dict[str, int] = {}
             self._clamped: dict[str, int] = {}
+            self._nonfinite: dict[str, int] = {}
             self._chunks = 0
             self._bytes = 0
             self._max_queue_depth = 0
@@ -437,6 +474,7 @@ class Recorder:
                 "dropped_unknown_topic": dict(self._dropped_unknown),
                 "dropped_unserialisable": dict(self._dropped_unserialisable),
                 "clamped_log_time": dict(self._clamped),
+                "nonfinite_to_null": dict(self._nonfinite),
                 "idle_writes": self._idle_writes,
             }
 
@@ -501,12 +539,22 @@ class Recorder:
     def _add(self, ep: _Episode, item: tuple[str, int, int, Any, Any]) -> None:
         topic, kind, log_time_ns, a, b = item
         try:
-            data = _encode(topic, kind, log_time_ns, a, b)
+            data, sanitised = _encode(kind, log_time_ns, a, b)
             cid = self._channel(ep, topic)
-        except (TypeError, ValueError, KeyError, RecursionError) as exc:
+        except Exception as exc:  # any bad message (or failing builder) is dropped, counted
             self._count_drop(self._dropped_unserialisable, topic)
-            log.debug("dropped a %s message: %s", topic, exc)
+            self._bad_log.warning(
+                topic,
+                time.monotonic_ns(),
+                "dropped a %s message: %s: %s",
+                topic,
+                type(exc).__name__,
+                exc,
+            )
             return
+        if sanitised:
+            with self._stats_lock:
+                self._nonfinite[topic] = self._nonfinite.get(topic, 0) + 1
         t = int(log_time_ns)
         last = ep.last_log_ns.get(cid)
         if last is not None and t < last:
@@ -667,15 +715,18 @@ def _percentiles(values: list[float]) -> dict[str, float]:
 def summarize(path: str | Path) -> dict[str, Any]:
     """What ``mirrorlimb info`` prints, as a JSON-ready dict.
 
-    Duration, message counts and rates per topic, gate decisions and rejections by layer
-    (``/gate`` messages where a layer did not pass, per layer name), and latency summaries in
+    Duration, message counts and rates per topic, gate decisions: executed, held, rejected
+    (a layer failed: some ``*_pass`` is false, or ``finite`` is false), rejections per layer
+    (``l1``, ``l2``, ``l3``, ``l4``, ``jump_pos``, ``finite``) and decisions per ``reason``;
+    latency summaries in
     ms: ``/ik`` ``solve_time_ms`` and every ``*_ms`` number in ``/metrics`` (e.g.
     ``input_to_command_ms``). Works on truncated files (``truncated`` is then True).
     """
     reader = _open_reader(path)
     topics: dict[str, dict[str, Any]] = {}
-    gate_frames = gate_accepted = 0
+    gate_frames = gate_accepted = gate_rejected = 0
     gate_by_layer: dict[str, int] = {}
+    gate_by_reason: dict[str, int] = {}
     gate_by_arm: dict[str, dict[str, int]] = {}
     latency: dict[str, list[float]] = {}
     t_min: int | None = None
@@ -703,17 +754,25 @@ def summarize(path: str | Path) -> dict[str, Any]:
         if topic == "/gate":
             gate_frames += 1
             arm = str(msg.get("arm", "?"))
-            per_arm = gate_by_arm.setdefault(arm, {"frames": 0, "accepted": 0})
-            per_arm["frames"] += 1
-            if msg.get("accepted") is True:
+            per_arm = gate_by_arm.setdefault(arm, {"decisions": 0, "executed": 0, "rejected": 0})
+            per_arm["decisions"] += 1
+            if msg.get("execute") is True:
                 gate_accepted += 1
-                per_arm["accepted"] += 1
-            layers = msg.get("layers")
-            if isinstance(layers, list):
-                for layer in layers:
-                    if isinstance(layer, dict) and layer.get("passed") is False:
-                        name = str(layer.get("name", "?"))
-                        gate_by_layer[name] = gate_by_layer.get(name, 0) + 1
+                per_arm["executed"] += 1
+            reason = str(msg.get("reason", "?"))
+            gate_by_reason[reason] = gate_by_reason.get(reason, 0) + 1
+            failed = [
+                key[: -len("_pass")]
+                for key, v in msg.items()
+                if v is False and key.endswith("_pass")
+            ]
+            if msg.get("finite") is False:
+                failed.append("finite")
+            if failed:
+                gate_rejected += 1
+                per_arm["rejected"] += 1
+                for name in failed:
+                    gate_by_layer[name] = gate_by_layer.get(name, 0) + 1
         elif topic == "/ik":
             v = msg.get("solve_time_ms")
             if isinstance(v, (int, float)) and math.isfinite(v):
@@ -744,11 +803,13 @@ def summarize(path: str | Path) -> dict[str, Any]:
         "messages": count,
         "topics": dict(sorted(topics.items())),
         "gate": {
-            "frames": gate_frames,
-            "accepted": gate_accepted,
-            "rejected": gate_frames - gate_accepted,
+            "decisions": gate_frames,
+            "executed": gate_accepted,
+            "held": gate_frames - gate_accepted,
+            "rejected": gate_rejected,
             "rejected_by_layer": dict(sorted(gate_by_layer.items())),
-            "by_arm": gate_by_arm,
+            "by_reason": dict(sorted(gate_by_reason.items())),
+            "by_arm": dict(sorted(gate_by_arm.items())),
         },
         "latency_ms": {k: _percentiles(v) for k, v in sorted(latency.items())},
     }

@@ -41,13 +41,16 @@ def format_summary(s: dict[str, Any]) -> str:
         lines.append(f"{topic:<24}{st['count']:>9}{st['rate_hz']:>10.1f}{st['bytes'] / 1e3:>10.1f}")
     gate = s["gate"]
     lines.append("")
-    if gate["frames"]:
+    if gate["decisions"]:
+        n = gate["decisions"]
         lines.append(
-            f"gate      {gate['frames']} decisions, {gate['accepted']} accepted, "
-            f"{gate['rejected']} rejected"
+            f"gate      {n} decisions, {gate['executed']} executed, {gate['held']} held, "
+            f"{gate['rejected']} rejected by a layer"
         )
-        for layer, n in gate["rejected_by_layer"].items():
-            lines.append(f"  {layer:<22}{n:>9} failed ({100.0 * n / gate['frames']:.1f} %)")
+        for layer, k in gate["rejected_by_layer"].items():
+            lines.append(f"  {layer + ' failed':<22}{k:>9}  ({100.0 * k / n:.1f} %)")
+        reasons = ", ".join(f"{r} {k}" for r, k in gate["by_reason"].items())
+        lines.append(f"  reasons: {reasons}")
     else:
         lines.append("gate      no /gate messages")
     lines.append("")
