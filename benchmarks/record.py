@@ -76,18 +76,50 @@ def _tick_messages(t_ns: int, k: int) -> list[tuple[str, dict[str, Any]]]:
             "/gate",
             {
                 "arm": "left",
-                "accepted": True,
-                "layers": [
-                    {"name": n, "passed": True, "value": 0.002, "threshold": 0.001}
-                    for n in ("l1_jitter_raw", "l2_jitter_ik", "l3_jump_raw", "l4_jump_ik")
-                ],
+                "t_ns": t_ns,
+                "execute": True,
+                "reason": "executed",
+                "phi": q,
+                "fresh": True,
+                "finite": True,
+                "l1_disp_m": 0.002,
+                "l1_rot_rad": 0.001,
+                "l1_pass": True,
+                "jump_pos_m": 0.002,
+                "jump_pos_pass": True,
+                "l3_theta_jump_rad": 0.01,
+                "l3_pass": True,
+                "l2_target_disp_m": 0.002,
+                "l2_target_rot_rad": 0.001,
+                "l2_phi_step_rad": 0.003,
+                "l2_pass": True,
+                "l4_phi_jump_rad": 0.003,
+                "l4_pass": True,
+                "anchored": False,
+                "recovery_count": 0,
+                "ramping": False,
+                "ik_rejects": 0,
             },
         ),
         ("/target/left", ms.pose_in_frame(t_ns, "world", (0.3, 0.2, 1.0), (0, 0, 0, 1))),
         ("/target/right", ms.pose_in_frame(t_ns, "world", (0.3, -0.2, 1.0), (0, 0, 0, 1))),
         (
             "/ik",
-            {"arm": "left", "q": q, "residual": 1e-5, "iterations": 3, "solve_time_ms": 0.4},
+            {
+                "q": q * 4,
+                "solve_time_ms": 0.4,
+                "arms": {
+                    arm: {
+                        "converged": True,
+                        "pos_err_m": 1e-5,
+                        "rot_err_rad": 1e-4,
+                        "iterations": 3,
+                        "restarted": False,
+                        "held": False,
+                    }
+                    for arm in ("left", "right")
+                },
+            },
         ),
         ("/command/joints", {"position": q * 4}),
         ("/state/joints", {"position": q * 4, "velocity": q * 4}),
