@@ -32,6 +32,7 @@ from mirrorlimb.gate import (
 from mirrorlimb.rotations import rotvec_from_xyzw, xyzw_from_rotvec
 
 DT_NS = 11_111_111  # 90 Hz input
+RATE_HZ_IN = 1e9 / DT_NS
 STALE_NS = 150_000_000
 IDENTITY = np.array([0.0, 0.0, 0.0, 1.0])
 HOME = np.array([0.30, -0.20, 0.40])
@@ -505,3 +506,21 @@ def test_gate_config_rejects_inconsistent_sizes() -> None:
     with pytest.raises(ValueError, match="reset phi"):
         gate.reset(HOME, IDENTITY, np.zeros(2), np.array([np.nan, 0.0, 0.0]))
     assert dataclasses.is_dataclass(GateConfig())
+
+
+def test_without_smoothing_the_gate_is_the_paper_formula_with_accepted_references() -> None:
+    """Fix (d) changes nothing when there is no smoother: same execute flags as E_t."""
+    cfg = GateConfig(smoothing="none")
+    rng = np.random.default_rng(3)
+    speed = np.repeat(rng.uniform(0.0, 0.2, 30), 10)  # m/s, piecewise constant
+    steps = rng.normal(size=(300, 3))
+    steps *= (speed / RATE_HZ_IN / np.linalg.norm(steps, axis=1))[:, None]
+    pos = HOME + np.cumsum(steps, axis=0)
+    samples = samples_from(pos)
+    gate = make_gate(cfg, pos_m=pos[0])
+    decisions = drive(gate, FakeArmIK(), samples)
+    phi0 = FakeArmIK.exact(pos[0], IDENTITY)
+    lit = literal_paper(cfg, samples, FakeArmIK(), phi0, "exec")
+    lit_exec = [True] + [not np.array_equal(lit[k], lit[k - 1]) for k in range(1, len(lit))]
+    assert [d.execute for d in decisions][1:] == lit_exec[1:]
+    assert 50 < sum(lit_exec) < 290  # both outcomes occur
