@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import tracemalloc
 from collections.abc import Iterator
 
 import mujoco
@@ -198,3 +199,28 @@ def test_g1_cameras_and_sites(sim: Sim) -> None:
     assert tip.shape == (3,) and tip[0] > 0.1  # in front of the robot
     with pytest.raises(RobotError, match="no site"):
         sim.site_position("nope")
+
+
+def test_control_tick_does_not_allocate(sim: Sim) -> None:
+    r = sim.robot
+    cmd = r.q_home_rad.copy()
+    q = np.zeros(len(cmd))
+    pos, quat = np.zeros(3), np.zeros(4)
+
+    def tick(k: int) -> None:
+        cmd[0] = r.q_home_rad[0] + 0.001 * (k % 7)
+        sim.set_command(cmd)
+        sim.step(2)
+        sim.q_rad(q)
+        sim.ee_pose("left", pos, quat)
+
+    for k in range(50):
+        tick(k)
+    tracemalloc.start()
+    before = tracemalloc.get_traced_memory()[0]
+    for k in range(1000):
+        tick(k)
+    grown = tracemalloc.get_traced_memory()[0] - before
+    tracemalloc.stop()
+    assert grown < 4096
+    assert np.isclose(np.linalg.norm(quat), 1.0)

@@ -8,6 +8,7 @@ never leaves here.
 
 from __future__ import annotations
 
+import math
 import os
 
 import numpy as np
@@ -106,7 +107,9 @@ class Sim:
     def _checked(self, q: NDArray[np.floating]) -> NDArray[np.floating]:
         if q.shape != (self.n_joints,):
             raise ValueError(f"joint vector has shape {q.shape}; expected ({self.n_joints},)")
-        if not np.all(np.isfinite(q)):
+        # Fast path without temporaries: a sum is finite unless an element is not (or the
+        # values are ~1e308, which the exact check below then lets through to be clipped).
+        if not math.isfinite(float(q.sum())) and not np.all(np.isfinite(q)):
             raise ValueError("joint vector has non-finite values; ignored")
         return q
 
@@ -160,22 +163,32 @@ class Sim:
             raise RobotError(f"no site {name!r}; sites: {', '.join(sites)}")
         return sid
 
-    def ee_pose(self, arm: str) -> tuple[F64, F64]:
-        """World pose of arm ``arm``'s EE site: (pos_m (3,), quat_xyzw (4,)), new arrays."""
+    def ee_pose(
+        self, arm: str, pos_out: F64 | None = None, quat_out: F64 | None = None
+    ) -> tuple[F64, F64]:
+        """World pose of arm ``arm``'s EE site: (pos_m (3,), quat_xyzw (4,)).
+
+        New arrays unless ``pos_out`` / ``quat_out`` are given (then filled and returned).
+        """
         sid = self._ee_site.get(arm)
         if sid is None:
             raise RobotError(
                 f"robot {self.robot.name} has no arm {arm!r}; arms: {list(self._ee_site)}"
             )
-        return self.site_pose(sid)
+        return self.site_pose(sid, pos_out, quat_out)
 
-    def site_pose(self, site: int | str) -> tuple[F64, F64]:
-        """World pose of a site (id or name): (pos_m (3,), quat_xyzw (4,))."""
+    def site_pose(
+        self, site: int | str, pos_out: F64 | None = None, quat_out: F64 | None = None
+    ) -> tuple[F64, F64]:
+        """World pose of a site (id or name): (pos_m (3,), quat_xyzw (4,)); see :meth:`ee_pose`."""
         sid = site if isinstance(site, int) else self._site_id(site)
-        pos = self.data.site_xpos[sid].copy()
+        pos = np.empty(3) if pos_out is None else pos_out
+        quat = np.empty(4) if quat_out is None else quat_out
+        pos[:] = self.data.site_xpos[sid]
         mujoco.mju_mat2Quat(self._quat_wxyz, self.data.site_xmat[sid])
-        w, x, y, z = self._quat_wxyz
-        return pos, np.array([x, y, z, w])
+        quat[:3] = self._quat_wxyz[1:]
+        quat[3] = self._quat_wxyz[0]
+        return pos, quat
 
     def site_position(self, name: str) -> F64:
         """World position of site ``name``, m (3,) (a copy)."""
