@@ -38,6 +38,7 @@ import hmac
 import ipaddress
 import json
 import logging
+import secrets
 import time
 from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass
@@ -612,6 +613,11 @@ def ingest_payload(
         return False
     put_frame(hub, source, robot, recv_ns)
     return True
+
+
+def make_token(configured: str = "") -> str:
+    """``configured`` when set (``server.token`` / ``--token``), else a fresh random token."""
+    return configured or secrets.token_urlsafe(16)
 
 
 def _dumps(obj: Any) -> str:
