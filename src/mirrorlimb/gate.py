@@ -404,11 +404,11 @@ class _JointGate:
     def _admit(self, t_ns: int, theta: F64) -> str | None:
         """Freshness, finiteness of theta, anchoring and the theta part of the jump check.
 
-        Returns a hold reason, ``"anchor"`` (this sample anchors), ``"jump"`` (the caller adds
-        its own jump verdicts) or None (consistent so far)."""
+        Returns a hold reason, ``"anchor"`` (this sample anchors the gate) or None (the caller
+        goes on with its jump layers; ``_f_l3v`` holds the theta part of layer 3)."""
         if theta.shape != (self.n_theta,):
             raise ValueError(f"theta must have shape ({self.n_theta},), got {theta.shape}")
-        self._f_finite = bool(math.isfinite(float(np.sum(theta)))) if self.n_theta else True
+        self._f_finite = bool(math.isfinite(float(theta.sum()))) if self.n_theta else True
         if not self._f_finite:
             return "not_finite"
         last = self._last_sample_ns
@@ -447,7 +447,7 @@ class _JointGate:
             return self._decide(t_ns, False, "no_pre")
         if phi.shape != (self.n_phi,):
             raise ValueError(f"phi must have shape ({self.n_phi},), got {phi.shape}")
-        if not math.isfinite(float(np.sum(phi))):
+        if not math.isfinite(float(phi.sum())):
             self._f_finite = False
             return self._decide(t_ns, False, "ik_not_finite")
         buf = self._phi_buf
@@ -467,7 +467,7 @@ class _JointGate:
                 self._ik_rejects = 0
                 self._f_l2 = True
                 self._phi_exec[:] = phi
-                self._commit_target(done=True)
+                self._commit_target()
                 return self._decide(t_ns, True, "executed")
             np.subtract(phi, self._phi_exec, out=buf)
             np.clip(buf, -lim, lim, out=buf)
@@ -486,10 +486,10 @@ class _JointGate:
         if not self._f_l2:
             return self._decide(t_ns, False, "ik_deadband")
         self._phi_exec[:] = phi
-        self._commit_target(done=False)
+        self._commit_target()
         return self._decide(t_ns, True, "executed")
 
-    def _commit_target(self, done: bool) -> None:
+    def _commit_target(self) -> None:
         """Subclass hook: the frame was executed; remember its target."""
 
 
@@ -661,7 +661,7 @@ class ArmGate(_JointGate):
         tq = self._target_quat
         tq[0], tq[1], tq[2], tq[3] = sq
 
-    def _commit_target(self, done: bool) -> None:
+    def _commit_target(self) -> None:
         self._p_exec[:] = self._target_list
         self._q_exec = self._target_q
         if self._ramping and self._ramp_done:
