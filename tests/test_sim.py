@@ -10,6 +10,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
+from mirrorlimb.config import SimConfig
 from mirrorlimb.errors import RobotError
 from mirrorlimb.robots import Robot, load_robot
 from mirrorlimb.rotations import matrix_from_xyzw
@@ -224,3 +225,24 @@ def test_control_tick_does_not_allocate(sim: Sim) -> None:
     tracemalloc.stop()
     assert grown < 4096
     assert np.isclose(np.linalg.norm(quat), 1.0)
+
+
+@pytest.mark.parametrize("self_collision", [False, True])
+def test_arm_self_collision_option(g1: tuple[Robot, mujoco.MjModel], self_collision: bool) -> None:
+    if self_collision:
+        r = load_robot("g1_dex", SimConfig(arm_self_collision=True))
+        s = Sim(r)
+    else:
+        r = g1[0]
+        s = Sim(*g1)
+    q = r.q_home_rad.copy()
+    roll = r.indices(["left_shoulder_roll_joint"])[0]
+    q[r.indices(["left_shoulder_pitch_joint", "left_elbow_joint"])] = [0.0, 1.0]
+    q[roll] = r.q_lower_rad[roll]  # swing the left arm across the chest
+    s.set_command(q)
+    s.step(500)
+    touching = {p for p in s.contacts() if "torso_link" in p and any("left_" in b for b in p)}
+    if self_collision:
+        assert touching and s.q_rad()[roll] > r.q_lower_rad[roll] + 0.5  # the torso stops it
+    else:
+        assert not touching and s.q_rad()[roll] == pytest.approx(r.q_lower_rad[roll], abs=0.05)
