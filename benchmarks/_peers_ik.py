@@ -148,7 +148,7 @@ def _log3_sym(R: Any) -> Any:
 
 
 class CasadiIpoptIK:
-    """xr_teleoperate's formulation, both arms in one NLP over their joints.
+    """xr_teleoperate's formulation, both arms in one NLP over their joints (MX graph).
 
     cost = 50 |p - p_t|^2 + |log3(R R_t^T)|^2 + 0.02 |q|^2 + 0.1 |q - q_last|^2 (summed over
     arms), joint bounds; IPOPT warm started at ``q_last``.
@@ -172,14 +172,14 @@ class CasadiIpoptIK:
             [model.joints[model.getJointId(n)].idx_q for a in self.arms for n in a.joint_names]
         )
         n = len(self.q_idx)
-        q = ca.SX.sym("q", n)
-        p = ca.SX.sym("p", 12 * len(self.arms) + n)  # per arm: p_t (3) + R_t (9, row-major)
+        # MX graph like casadi.Opti (what xr_teleoperate uses); expand=True turns it into SX.
+        q_parts = [ca.MX.sym(f"q_{a.name}", len(a.joint_names)) for a in self.arms]
+        q = ca.vertcat(*q_parts)
+        p = ca.MX.sym("p", 12 * len(self.arms) + n)  # per arm: p_t (3) + R_t (9, row-major)
         cost = 0
         self._fk_funcs = []
-        off = 0
         for k, arm in enumerate(self.arms):
-            na = len(arm.joint_names)
-            qa = q[off : off + na]
+            qa = q_parts[k]
             T = casadi_fk(model, arm, qa, q_const)
             self._fk_funcs.append(ca.Function(f"fk_{arm.name}", [qa], [T]))
             p_t = p[12 * k : 12 * k + 3]
@@ -187,7 +187,6 @@ class CasadiIpoptIK:
             err_p = T[:3, 3] - p_t
             err_r = _log3_sym(T[:3, :3] @ R_t.T)
             cost = cost + 50.0 * ca.sumsqr(err_p) + ca.sumsqr(err_r)
-            off += na
         q_last = p[12 * len(self.arms) :]
         cost = cost + 0.02 * ca.sumsqr(q) + 0.1 * ca.sumsqr(q - q_last)
         opts = {
@@ -198,8 +197,6 @@ class CasadiIpoptIK:
             "ipopt.sb": "yes",
             "expand": expand,
         }
-        # SX graphs are already expanded; keep the flag for the record only.
-        opts.pop("expand")
         self.solver = ca.nlpsol("ik", "ipopt", {"x": q, "p": p, "f": cost}, opts)
         self.lbx = np.asarray(model.lowerPositionLimit)[self.q_idx]
         self.ubx = np.asarray(model.upperPositionLimit)[self.q_idx]

@@ -7,7 +7,9 @@ Targets are reachable by construction: each arm follows a smooth random joint tr
 is the forward kinematics of it; at a few ticks both arms relocate to a fresh uniform random
 configuration (a large jump of the target), then walk on from there. Every method starts from the
 home posture and is warm started with its own previous output. Accuracy is measured with
-Pinocchio FK on each output; a frame counts as converged below 1 mm and 1 degree.
+Pinocchio FK on each output; a frame counts as converged below 1 mm and 1 degree. Times are
+wall clock (perf_counter) around each both-arm call, plus the thread's CPU time for the same call
+(a shared machine inflates wall-clock tails; CPU time shows what the solver itself costs).
 """
 
 from __future__ import annotations
@@ -96,14 +98,17 @@ def run_method(
     hi = np.asarray(model.upperPositionLimit)
     q = q_home.copy()
     times_us: list[float] = []
+    cpu_us: list[float] = []  # thread CPU time: less sensitive to other load on the machine
     pos_err: dict[str, list[float]] = {a.name: [] for a in arms}
     rot_err: dict[str, list[float]] = {a.name: [] for a in arms}
     violations = 0
     nonfinite = 0
     for targets in seq:
+        c0 = time.thread_time_ns()
         t0 = time.perf_counter_ns()
         q_new = solve(q, targets)
         times_us.append((time.perf_counter_ns() - t0) / 1e3)
+        cpu_us.append((time.thread_time_ns() - c0) / 1e3)
         if not np.all(np.isfinite(q_new)):
             nonfinite += 1
             q_new = q
@@ -130,10 +135,17 @@ def run_method(
             if hit.size:
                 ticks_to.append(int(hit[0]))
     t_arr = np.array(times_us)
+    tracking = np.ones(len(seq), dtype=bool)
+    tracking[reloc] = False
     return {
         "solve_us_p50": round(float(np.percentile(t_arr, 50)), 1),
         "solve_us_p99": round(float(np.percentile(t_arr, 99)), 1),
+        "solve_us_p99_without_relocation_ticks": round(
+            float(np.percentile(t_arr[tracking], 99)), 1
+        ),
         "solve_us_max": round(float(t_arr.max()), 1),
+        "solve_cpu_us_p50": round(float(np.percentile(cpu_us, 50)), 1),
+        "solve_cpu_us_p99": round(float(np.percentile(cpu_us, 99)), 1),
         "converged_frac": round(float(ok.mean()), 4),
         "pos_err_mm_p50": round(float(np.percentile(pe, 50)) * 1e3, 4),
         "pos_err_mm_p99": round(float(np.percentile(pe, 99)) * 1e3, 4),
@@ -217,16 +229,19 @@ def main(argv: list[str] | None = None) -> int:
         fk_err = check_casadi_fk(casadi_ik, model, arms, q_home)
         out["casadi_ipopt"] = run_method(casadi_ik.solve, model, arms, q_home, seq, reloc)
         out["casadi_ipopt"]["fk_check_max_abs"] = fk_err
-        out["casadi_ipopt"]["options"] = "max_iter 50, tol 1e-6, SX graph"
-        shipped = CasadiIpoptIK(model, arms, q_home, max_iter=30, tol=1e-4)
+        out["casadi_ipopt"]["options"] = "MX graph, max_iter 50, tol 1e-6"
+        shipped = CasadiIpoptIK(model, arms, q_home, max_iter=30, tol=1e-4, expand=True)
         out["casadi_ipopt_shipped"] = run_method(shipped.solve, model, arms, q_home, seq, reloc)
-        out["casadi_ipopt_shipped"]["options"] = "max_iter 30, tol 1e-4, SX graph (expanded)"
+        out["casadi_ipopt_shipped"]["options"] = "MX graph expanded to SX, max_iter 30, tol 1e-4"
     except ImportError as exc:
         out["casadi_ipopt"] = {"skipped": str(exc)}
     try:
         pink_ik = PinkIK(model, arms, q_home, orientation_cost=cfg.orientation_weight)
         out["pink"] = run_method(pink_ik.solve, model, arms, q_home, seq, reloc)
         out["pink"]["mode"] = "iterated to 0.1 mm / 1e-3 rad, at most 20 QPs per tick (daqp)"
+        pink_1 = PinkIK(model, arms, q_home, orientation_cost=cfg.orientation_weight, max_iter=1)
+        out["pink_one_step"] = run_method(pink_1.solve, model, arms, q_home, seq, reloc)
+        out["pink_one_step"]["mode"] = "one QP per tick (daqp)"
     except ImportError as exc:
         out["pink"] = {"skipped": str(exc)}
 

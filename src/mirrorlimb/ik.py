@@ -17,12 +17,17 @@ Per arm and iteration (all quantities in the world frame):
   at the bound and the step is re-solved for the other joints, so a joint at a limit neither
   pushes into it nor stalls the others. The result is clipped to the limits exactly.
 
-Recovery: when the warm start does not converge within ``max_iterations``, restart seeds (the
-rest posture, then fixed seeded perturbations of it) are tried from a per-tick iteration budget
-(``restart_budget_iterations``); seeds not reached this tick are continued on the next ticks.
-A seed's solution is taken when it converges (or is far better than the warm start). Once every
-seed has failed for a target, restarts pause until the target moves on, so an unreachable target
-costs only the warm-start iterations each tick.
+Recovery: when the warm start does not converge within ``max_iterations``, restart seeds are
+tried: the ``restarts - 1`` entries of a fixed, seeded library of configurations (256 per arm,
+spread over the joint ranges, wrist poses precomputed) whose wrist poses are nearest the target,
+then the rest posture. They are run from a per-tick iteration budget
+(``restart_budget_iterations``); seeds not reached this tick are continued on the next ticks, so
+the time per tick stays bounded (about ``max_iterations + restart_budget_iterations`` steps per
+arm at worst). A seed's solution is taken when it converges (or when it is far better than the
+warm start). Once every seed has failed for a target, restarts pause until the target moves
+3 cm or 0.3 rad on; targets beyond the arm's reach (farther from the first arm joint than the
+sum of the link lengths) skip restarts, so an unreachable target costs only the warm-start
+iterations each tick.
 """
 
 from __future__ import annotations
