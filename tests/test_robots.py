@@ -236,3 +236,24 @@ def test_decimated_mesh_has_fewer_faces(tmp_path: Path) -> None:
     assert cache.misses == 1 and cache.hits == 0
     again = MeshCache(tmp_path)
     assert again.decimated(src, 2000) == out and again.hits == 1 and again.misses == 0
+
+
+def test_a_robot_is_just_a_folder_on_the_search_path(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    folder = tmp_path / "my_panda"
+    shutil.copytree(robots.robot_defs_dir() / "panda", folder)
+    toml = folder / "robot.toml"
+    toml.write_text(
+        toml.read_text().replace("pos_m = [0.0, 0.0, 0.7]", "pos_m = [0.0, 0.5, 0.7]", 1)
+    )
+    monkeypatch.setenv(robots.ROBOT_PATH_ENV, str(tmp_path))
+    assert "my_panda" in robot_names() and "g1_dex" in robot_names()
+    assert main(["robots"]) == 0
+    assert "my_panda:" in capsys.readouterr().out
+    r = load_robot("my_panda")
+    pos_err, _ = _fk_errors(r, r.build_mjmodel(), 5, seed=3)
+    assert pos_err < 1e-6
+    pd = r.pin_model.createData()
+    pin.framesForwardKinematics(r.pin_model, pd, r.q_home_rad)
+    assert pd.oMf[r.pin_model.getFrameId("right_ee")].translation[1] == pytest.approx(0.5, abs=1e-6)

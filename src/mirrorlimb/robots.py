@@ -79,10 +79,34 @@ def robot_defs_dir() -> Path:
     return Path(str(resources.files("mirrorlimb") / "robot_defs"))
 
 
+ROBOT_PATH_ENV = "MIRRORLIMB_ROBOT_PATH"
+_NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_-]*$")
+
+
+def robot_search_dirs() -> list[Path]:
+    """Where robot folders are looked up: each directory in ``$MIRRORLIMB_ROBOT_PATH``
+    (os.pathsep-separated; first match wins), then the package's own ``robot_defs``."""
+    extra = [Path(p) for p in os.environ.get(ROBOT_PATH_ENV, "").split(os.pathsep) if p]
+    return [*extra, robot_defs_dir()]
+
+
+def robot_folder(name: str) -> Path:
+    """The folder of robot ``name`` (RobotError listing the valid names if there is none)."""
+    if not isinstance(name, str) or not _NAME_RE.match(name):
+        raise _unknown(str(name))
+    for root in robot_search_dirs():
+        if (root / name / "robot.toml").is_file():
+            return root / name
+    raise _unknown(name)
+
+
 def robot_names() -> list[str]:
-    """Names of the robot definitions, sorted."""
-    root = robot_defs_dir()
-    return sorted(p.name for p in root.iterdir() if (p / "robot.toml").is_file())
+    """Names of the robot definitions found in :func:`robot_search_dirs`, sorted."""
+    names: set[str] = set()
+    for root in robot_search_dirs():
+        if root.is_dir():
+            names.update(p.name for p in root.iterdir() if (p / "robot.toml").is_file())
+    return sorted(names)
 
 
 def _unknown(name: str) -> RobotError:
@@ -791,17 +815,9 @@ def _wxyz(R: F64) -> F64:
     return np.array([q[3], q[0], q[1], q[2]])
 
 
-_NAME_RE = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]*$")
-
-
 def load_robot(name: str, sim_cfg: SimConfig | None = None) -> Robot:
     """Load robot definition ``name`` (RobotError listing the valid names if unknown)."""
-    if not isinstance(name, str) or not _NAME_RE.match(name):
-        raise _unknown(str(name))
-    folder = robot_defs_dir() / name
-    if not (folder / "robot.toml").is_file():
-        raise _unknown(name)
-    return Robot(parse_robot_toml(name, folder), sim_cfg)
+    return Robot(parse_robot_toml(name, robot_folder(name)), sim_cfg)
 
 
 def load_robot_dir(folder: Path, sim_cfg: SimConfig | None = None) -> Robot:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from mirrorlimb.robots import parse_robot_toml, robot_defs_dir, robot_names
+from mirrorlimb.robots import parse_robot_toml, robot_folder, robot_names
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -15,7 +15,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     for name in robot_names():
-        d = parse_robot_toml(name, robot_defs_dir() / name)
+        d = parse_robot_toml(name, robot_folder(name))
         arms = ", ".join(f"{a.name} ({len(a.joint_names)} DoF)" for a in d.arms) or "none"
         hands = ", ".join(f"{h.name} {h.kind} ({len(h.joint_names)} DoF)" for h in d.hands)
         print(f"{name}: {d.description}")
