@@ -491,7 +491,9 @@ class StallingFile:
         self._f.close()
 
 
-def test_full_queue_drops_and_counts_per_topic(tmp_path: Path) -> None:
+def test_full_queue_drops_and_counts_per_topic(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
     files: list[StallingFile] = []
 
     def opener(p: Path) -> StallingFile:
@@ -504,8 +506,11 @@ def test_full_queue_drops_and_counts_per_topic(tmp_path: Path) -> None:
     disk.gate.clear()
     assert rec.write("/metrics", 0, {"i": 0})
     _wait(disk.stalled.is_set, "the writer thread to block in flush")
-    accepted = [rec.write("/metrics", i, {"i": i}) for i in range(1, 41)]
-    accepted += [rec.write_raw("udp", 100, b"x") for _ in range(5)]
+    with caplog.at_level(logging.WARNING, logger="mirrorlimb.record"):
+        accepted = [rec.write("/metrics", i, {"i": i}) for i in range(1, 41)]
+        accepted += [rec.write_raw("udp", 100, b"x") for _ in range(5)]
+    full = [r for r in caplog.records if "queue full" in r.getMessage()]
+    assert len(full) == 1  # rate-limited, never silent
     assert accepted[:16] == [True] * 16 and not any(accepted[16:])
     st = rec.stats()
     assert st["dropped_overflow"] == {"/metrics": 24, "/input/raw": 5}

@@ -217,6 +217,7 @@ class Recorder:
         self._failed = False
         self._lifecycle = threading.Lock()
         self._bad_log = RateLimitedLog(log)
+        self._drop_log = RateLimitedLog(log)
         self._stats_lock = threading.Lock()
         self._thread: threading.Thread | None = None
         self._episode: _Episode | None = None
@@ -246,7 +247,7 @@ class Recorder:
             return self._count_drop(self._dropped_unknown, topic)
         q = self._queue
         if len(q) >= self._queue_size:
-            return self._count_drop(self._dropped_overflow, topic)
+            return self._overflow(topic)
         q.append((topic, _DICT, log_time_ns, message, None))
         return True
 
@@ -259,7 +260,7 @@ class Recorder:
             return self._refuse("/input/raw")
         q = self._queue
         if len(q) >= self._queue_size:
-            return self._count_drop(self._dropped_overflow, "/input/raw")
+            return self._overflow("/input/raw")
         q.append(("/input/raw", _RAW, recv_ns, payload, source))
         return True
 
@@ -274,7 +275,7 @@ class Recorder:
             return self._refuse(topic)
         q = self._queue
         if len(q) >= self._queue_size:
-            return self._count_drop(self._dropped_overflow, topic)
+            return self._overflow(topic)
         q.append((topic, _IMAGE, log_time_ns, jpeg, frame_id))
         return True
 
@@ -282,6 +283,20 @@ class Recorder:
         if self._failed:
             return self._count_drop(self._dropped_failed, topic)
         self._idle_writes += 1  # not a loss: nothing is being recorded
+        return False
+
+    def _overflow(self, topic: str) -> bool:
+        with self._stats_lock:
+            n = self._dropped_overflow.get(topic, 0) + 1
+            self._dropped_overflow[topic] = n
+        self._drop_log.warning(
+            "overflow",
+            time.monotonic_ns(),
+            "recorder queue full (%d): dropping messages (%s: %d so far)",
+            self._queue_size,
+            topic,
+            n,
+        )
         return False
 
     def _count_drop(self, counter: dict[str, int], topic: str) -> bool:
