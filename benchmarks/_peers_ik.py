@@ -1,8 +1,6 @@
-"""Bench-only: the robot loader fallback and the peer IK solvers compared in benchmarks/ik.py.
+"""Bench-only: the robot loader and the peer IK solvers compared in benchmarks/ik.py.
 
-* :func:`load_arm_model` -> (pinocchio model, arm specs, home q): ``mirrorlimb.robots`` when it
-  exists, else the G1 (29 DoF + Dex3 hands) URDF from example-robot-data with legs and waist
-  locked (fixed base, arms and hands free).
+* :func:`load_arm_model` -> (pinocchio model, arm specs, home q) from ``mirrorlimb.robots``.
 * :class:`CasadiIpoptIK`: the xr_teleoperate formulation (both arms in one NLP), with forward
   kinematics built symbolically in CasADi from the Pinocchio model's joint placements and axes.
 * :class:`PinkIK`: pin-pink differential IK (one QP per iteration, qpsolvers + daqp), iterated
@@ -13,7 +11,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -21,65 +18,14 @@ import pinocchio as pin
 
 from mirrorlimb.ik import ArmTarget
 from mirrorlimb.robot_spec import ArmSpec
+from mirrorlimb.robots import load_robot
 from mirrorlimb.rotations import matrix_from_xyzw
-
-G1_ARM_JOINTS = (
-    "shoulder_pitch_joint",
-    "shoulder_roll_joint",
-    "shoulder_yaw_joint",
-    "elbow_joint",
-    "wrist_roll_joint",
-    "wrist_pitch_joint",
-    "wrist_yaw_joint",
-)
-# A natural elbow-bent posture (shoulder pitch/roll/yaw, elbow, wrist roll/pitch/yaw), rad;
-# roll and yaw mirror between the arms.
-_G1_REST_LEFT = np.array([0.2, 0.25, 0.0, 0.9, 0.0, 0.0, 0.0])
-_G1_REST_RIGHT = _G1_REST_LEFT * np.array([1.0, -1.0, -1.0, 1.0, -1.0, 1.0, -1.0])
-
-
-def g1_fallback() -> tuple[pin.Model, list[ArmSpec], np.ndarray]:
-    """G1 with hands from example-robot-data; legs and waist locked at zero."""
-    prefix = Path(pin.__file__).resolve()
-    while prefix.name != "cmeel.prefix" and prefix != prefix.parent:
-        prefix = prefix.parent
-    share = prefix / "share"
-    urdf = share / "example-robot-data/robots/g1_description/urdf/g1_29dof_with_hand_rev_1_0.urdf"
-    full = pin.buildModelFromUrdf(str(urdf))
-    lock = [
-        full.getJointId(n)
-        for n in full.names[1:]
-        if any(k in n for k in ("hip", "knee", "ankle", "waist"))
-    ]
-    model = pin.buildReducedModel(full, lock, pin.neutral(full))
-    arms = [
-        ArmSpec(
-            name=side,
-            joint_names=tuple(f"{side}_{j}" for j in G1_ARM_JOINTS),
-            ee_frame=f"{side}_hand_palm_link",
-            rest_q_rad=rest.copy(),
-        )
-        for side, rest in (("left", _G1_REST_LEFT), ("right", _G1_REST_RIGHT))
-    ]
-    q_home = pin.neutral(model)
-    for arm in arms:
-        for jn, v in zip(arm.joint_names, arm.rest_q_rad, strict=True):
-            q_home[model.joints[model.getJointId(jn)].idx_q] = v
-    return model, arms, q_home
 
 
 def load_arm_model(robot: str) -> tuple[pin.Model, list[ArmSpec], np.ndarray, str]:
-    """(model, arm specs, home q, source) for ``robot``; source says where it came from."""
-    try:
-        from mirrorlimb import robots  # type: ignore[attr-defined,unused-ignore]
-
-        r = robots.load_robot(robot)
-        return r.pin_model, list(r.arms), np.asarray(r.q_home_rad, dtype=np.float64), "robots"
-    except Exception:  # robots not built (or mid-edit): fall back for the one known robot
-        if robot != "g1_dex":
-            raise
-        model, arms, q_home = g1_fallback()
-        return model, arms, q_home, "example-robot-data fallback"
+    """(Pinocchio model, arm specs, home q, source) of ``robot`` from ``mirrorlimb.robots``."""
+    r = load_robot(robot)
+    return r.pin_model, list(r.arms), np.asarray(r.q_home_rad, dtype=np.float64), "robots"
 
 
 # ---------------------------------------------------------------------------- CasADi / IPOPT
