@@ -270,9 +270,13 @@ def test_message_forms_nonfinite_and_unserialisable(rec: Recorder) -> None:
     assert rec.write("/metrics", 5, {"obj": object()})  # unserialisable: dropped
     assert rec.write("/metrics", 6, lambda: 1 / 0)  # a failing builder: dropped
     assert not rec.write("/not/a/topic", 7, {})
+    assert rec.write("/tf", -1, {"transforms": []})  # bad log times: dropped, not fatal
+    assert rec.write("/tf", 1 << 64, {"transforms": []})
+    assert rec.write("/tf", "soon", {"transforms": []})  # type: ignore[arg-type]
     rec.stop()
     st = rec.stats()
-    assert st["dropped_unserialisable"] == {"/metrics": 2}
+    assert st["error"] is None
+    assert st["dropped_unserialisable"] == {"/metrics": 2, "/tf": 3}
     assert st["dropped_unknown_topic"] == {"/not/a/topic": 1}
     assert st["nonfinite_to_null"] == {"/metrics": 1}  # ik_message already made inf null
     got = list(read_episode(path))

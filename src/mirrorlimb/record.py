@@ -60,6 +60,7 @@ _COMPRESSION: Final[Mapping[str, CompressionType]] = {
 }
 _POLL_S: Final = 0.002  # writer thread idle poll; bounds the delay of a wake-up
 _YIELD_EVERY_NS: Final = 200_000  # writer thread releases the GIL this often while busy
+_MAX_TIME_NS: Final = 1 << 63
 _RECORD_OVERHEAD_BYTES: Final = 31  # MCAP message record header (opcode, length, fields)
 
 _NAME_RE = re.compile(r"^(?P<robot>.+)_(?P<stamp>\d{8}-\d{6})_(?P<index>\d{3,})\.mcap$")
@@ -554,7 +555,10 @@ class Recorder:
     def _add(self, ep: _Episode, item: tuple[str, int, int, Any, Any]) -> None:
         topic, kind, log_time_ns, a, b = item
         try:
-            data, sanitised = _encode(kind, log_time_ns, a, b)
+            t = int(log_time_ns)
+            if not 0 <= t < _MAX_TIME_NS:
+                raise ValueError(f"log time {t} ns is outside [0, 2**63)")
+            data, sanitised = _encode(kind, t, a, b)
             cid = self._channel(ep, topic)
         except Exception as exc:  # any bad message (or failing builder) is dropped, counted
             self._count_drop(self._dropped_unserialisable, topic)
@@ -570,14 +574,11 @@ class Recorder:
         if sanitised:
             with self._stats_lock:
                 self._nonfinite[topic] = self._nonfinite.get(topic, 0) + 1
-        t = int(log_time_ns)
         last = ep.last_log_ns.get(cid)
         if last is not None and t < last:
             t = last
             with self._stats_lock:
                 self._clamped[topic] = self._clamped.get(topic, 0) + 1
-        elif t < 0:
-            t = 0
         ep.last_log_ns[cid] = t
         ep.writer.add_message(channel_id=cid, log_time=t, data=data, publish_time=t)
         if not ep.chunk_bytes:
