@@ -83,7 +83,8 @@ class ArmSolution(NamedTuple):
     ``pos_err_m`` / ``rot_err_rad`` are the residuals at the returned configuration (rotation
     residual is reported even in position-only mode, where it is not minimised). ``iterations``
     counts every step taken this tick, restarts included. ``held`` means the target was not
-    finite: the arm's joints were left as given and the residuals are ``inf``.
+    finite: the arm's joints were left as given and the residuals are ``inf``. ``solve_ns`` is
+    this arm's share of the call (perf_counter_ns).
     """
 
     converged: bool
@@ -92,6 +93,7 @@ class ArmSolution(NamedTuple):
     iterations: int
     restarted: bool
     held: bool
+    solve_ns: int
 
 
 class IkResult(NamedTuple):
@@ -269,7 +271,7 @@ class ArmIK:
                 raise RobotError(f"unknown arm {name!r}; this solver has {self.arm_names}")
             if target is None:
                 continue
-            sols[name] = self._solve_arm(arm, q, target)
+            sols[name] = self._solve_arm(arm, q, target, time.perf_counter_ns())
         # Joints of other arms / non-arm joints pass through, made finite for pinocchio callers.
         out = q.copy()
         if not math.isfinite(float(out.sum())):
@@ -452,7 +454,7 @@ class ArmIK:
         R[2, 2] = 1.0 - s * (x * x + y * y)
         return True
 
-    def _solve_arm(self, a: _Arm, q: F64, target: ArmTarget) -> ArmSolution:
+    def _solve_arm(self, a: _Arm, q: F64, target: ArmTarget, t0_ns: int) -> ArmSolution:
         cfg = self.cfg
         inf = math.inf
         if not self._set_target(a, target):
@@ -460,7 +462,7 @@ class ArmIK:
             cur = q[a.q_idx]
             if not np.all(np.isfinite(cur)):
                 q[a.q_idx] = a.last_ok_q
-            return ArmSolution(False, inf, inf, 0, False, True)
+            return ArmSolution(False, inf, inf, 0, False, True, time.perf_counter_ns() - t0_ns)
         cur = a.tmpn
         np.take(q, a.q_idx, out=cur)
         if not math.isfinite(float(cur.sum())):
@@ -491,7 +493,8 @@ class ArmIK:
                 a.seed_cursor = 0
         if conv:
             np.take(q, a.q_idx, out=a.last_ok_q)
-        return ArmSolution(conv, pos_err, rot_err, steps, restarted, False)
+        dt_ns = time.perf_counter_ns() - t0_ns
+        return ArmSolution(conv, pos_err, rot_err, steps, restarted, False, dt_ns)
 
     def _order_seeds(self, a: _Arm) -> None:
         """a.seeds = library entries with wrist poses nearest the target, then rest last."""
