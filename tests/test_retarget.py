@@ -224,7 +224,8 @@ def test_arm_motion_does_not_change_the_result(g1: Robot, side: str) -> None:
 def test_non_finite_input_holds_the_last_output(g1: Robot, side: str) -> None:
     rt = dex(g1, side)
     pos, quat = synthetic_hand.hand_joints(side, synthetic_hand.PRESETS["relaxed"])
-    good = rt.step(pos, quat)
+    for _ in range(10):
+        good = rt.step(pos, quat)
     bad_inputs = []
     for joint in (1, THUMB_TIP, INDEX_TIP, 15):
         for value in (np.nan, np.inf):

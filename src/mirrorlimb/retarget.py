@@ -71,7 +71,10 @@ NOMINAL_HUMAN_PATH_M = (0.130, 0.180, 0.190)
 
 _MAX_STEP_RAD = 0.5  # trust region: no joint moves more than this in one iteration
 _LAMBDA_MIN = 1e-12
-_RESTART_PAUSE = 8  # frames without restarts after a fruitless round of seeds
+# Frames without restarts after a round of seeds gained nothing; doubles per fruitless round.
+_RESTART_PAUSE = 8
+_RESTART_PAUSE_MAX = 512
+_COST_REL_TOL = 1e-4  # relative cost decrease below which the optimiser stops
 _COST_DONE = 0.5 * 1e-5**2  # cost of a 10 um tip error: nothing left to gain
 _LAMBDA_MAX = 1e3
 _SCALE_MIN = 0.2
@@ -271,6 +274,7 @@ class DexRetargeter:
         self._seed_next = 1 % len(self._seeds)
         self._restart_wait = 0
         self._restart_failures = 0
+        self._restart_pause = _RESTART_PAUSE
         self.restart_count = 0
         """Solves re-run from another seed because the first stayed far from the targets."""
         self._q = self._seeds[0].copy()
@@ -373,6 +377,7 @@ class DexRetargeter:
         self._q[:] = self._seeds[0]
         self._seed_next = 1 % len(self._seeds)
         self._restart_wait = self._restart_failures = 0
+        self._restart_pause = _RESTART_PAUSE
         self._last = RetargetResult(self.open_q_rad.copy(), 0.0, 0, 0.0)
 
     def calibrate(self, open_hand_positions_m: F64) -> float:
@@ -456,35 +461,36 @@ class DexRetargeter:
         cost, slot, iters = self._solve()
 
         # Recovery from local minima (a thumb rotated the wrong way): one more solve from the
-        # next seed, kept if better. After a whole round of seeds without a gain (targets out of
-        # reach), restarts pause for a few frames.
-        if cfg.restart_tol_m > 0.0 and self._frame_err(slot) > cfg.restart_tol_m:
-            if self._restart_wait > 0:
-                self._restart_wait -= 1
+        # next seed, kept only if it at least halves the cost (no flicker between near-equal
+        # poses). After a whole round of seeds without a gain (targets out of reach), restarts
+        # pause, for twice as long after each such round.
+        err = self._frame_err(slot)
+        if cfg.restart_tol_m <= 0.0 or err <= cfg.restart_tol_m:
+            self._restart_pause = _RESTART_PAUSE
+        elif self._restart_wait > 0:
+            self._restart_wait -= 1
+        else:
+            best_q = self._q.copy()
+            self._q[:] = self._seeds[self._seed_next]
+            self._seed_next = max(1, (self._seed_next + 1) % len(self._seeds))
+            cost2, slot2, iters2 = self._solve()
+            iters += iters2
+            self.restart_count += 1
+            if cost2 < 0.5 * cost:
+                slot = slot2
+                err = self._frame_err(slot)
+                self._restart_failures = 0
             else:
-                best_q, best_e = self._q.copy(), self._err[slot].copy()
-                self._q[:] = self._seeds[self._seed_next]
-                self._seed_next = max(1, (self._seed_next + 1) % len(self._seeds))
-                cost2, slot2, iters2 = self._solve()
-                iters += iters2
-                self.restart_count += 1
-                if cost2 < cost:
-                    slot = slot2
-                if cost2 < 0.5 * cost:
+                self._q[:] = best_q
+                self._restart_failures += 1
+                if self._restart_failures >= len(self._seeds) - 1:
                     self._restart_failures = 0
-                else:
-                    if cost2 >= cost:
-                        self._q[:] = best_q
-                        self._err[slot][:] = best_e
-                    self._restart_failures += 1
-                    if self._restart_failures >= len(self._seeds) - 1:
-                        self._restart_failures = 0
-                        self._restart_wait = _RESTART_PAUSE
+                    self._restart_wait = self._restart_pause
+                    self._restart_pause = min(2 * self._restart_pause, _RESTART_PAUSE_MAX)
         q_hand = self._q[self._perm]
         if not np.isfinite(q_hand).all():  # cannot happen with finite input; never emit NaN
             self._q[self._perm] = self._last.q_rad
             return self._hold()
-        err = self._frame_err(slot)
         self._last = RetargetResult(q_hand, err, iters, beta)
         return RetargetResult(q_hand.copy(), err, iters, beta)
 
@@ -544,8 +550,11 @@ class DexRetargeter:
             if cost_try <= cost:
                 q, q_try = q_try, q
                 cur, alt = alt, cur
+                stalled = cost - cost_try <= _COST_REL_TOL * cost
                 cost = cost_try
                 lam = max(lam / 3.0, _LAMBDA_MIN)
+                if stalled:  # out-of-reach targets: the residual stays, stop polishing it
+                    break
             else:
                 lam *= 10.0
                 if lam > _LAMBDA_MAX:
