@@ -10,7 +10,8 @@ Three phases, all with a realistic message mix per 100 Hz control tick: 8 tick t
   writer thread runs (p99/max of the work duration vs. a baseline with no recorder).
 - ``throughput``: the same mix written as fast as possible into a large queue; messages/s and
   MB/s from the first write until stop() has finished the file.
-- ``replay``: left for the replay benchmark (null here).
+- ``replay``: replay speed of the realtime phase's episode; null until ``_replay`` is written
+  with the replay stage.
 
 Usage: python benchmarks/record.py [--quick]
 """
@@ -266,6 +267,12 @@ def _throughput(rec: Recorder, n_ticks: int, jpeg: list[bytes], raw: str) -> dic
     }
 
 
+def _replay(path: Path) -> dict[str, Any] | None:
+    """Replay speed of the episode at ``path`` (to be filled in with the replay stage)."""
+    del path
+    return None
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="short run for development")
@@ -303,6 +310,7 @@ def main() -> int:
             version="bench",
         )
         thr = _throughput(big, n_ticks, jpeg, raw)
+        replay = _replay(Path(path))
     result = {
         "benchmark": "record",
         "quick": args.quick,
@@ -322,7 +330,7 @@ def main() -> int:
         "realtime": live,
         "baseline_no_recorder": baseline,
         "throughput": thr,
-        "replay": None,  # filled in by the replay benchmark
+        "replay": replay,
     }
     print(json.dumps(result))
     return 0
