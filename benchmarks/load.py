@@ -11,8 +11,11 @@ frames per second at 320x240 from one camera (needs EGL or OSMesa).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import os
 import platform
+import subprocess
 import sys
 import tempfile
 import time
@@ -25,13 +28,26 @@ from mirrorlimb.robots import load_robot, robot_names
 from mirrorlimb.sim import Sim
 
 
-def _build_s(name: str, cfg: SimConfig) -> tuple[float, float, dict[str, int], int]:
+def _measure_build(name: str, cfg: SimConfig) -> dict[str, Any]:
     t0 = time.perf_counter()
     robot = load_robot(name, cfg)
     t1 = time.perf_counter()
     model = robot.build_mjmodel()
     t2 = time.perf_counter()
-    return t1 - t0, t2 - t1, robot.mesh_stats, int(model.nmeshface)
+    return {"pin_s": t1 - t0, "mj_s": t2 - t1, "stats": robot.mesh_stats, "faces": model.nmeshface}
+
+
+def _build_s(name: str, cfg: SimConfig) -> tuple[float, float, dict[str, int], int]:
+    """Build in a fresh process: MuJoCo caches processed meshes within a process."""
+    fields = json.dumps(dataclasses.asdict(cfg))
+    proc = subprocess.run(
+        [sys.executable, __file__, "--measure-build", name, fields],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
+    r = json.loads(proc.stdout)
+    return float(r["pin_s"]), float(r["mj_s"]), dict(r["stats"]), int(r["faces"])
 
 
 def bench_robot(name: str, quick: bool) -> dict[str, Any]:
@@ -94,13 +110,21 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="fewer steps, skip the cold cache")
     parser.add_argument("--robot", action="append", help="robot(s) to measure (default: all)")
+    parser.add_argument(
+        "--measure-build", nargs=2, metavar=("ROBOT", "SIMCONFIG_JSON"), help=argparse.SUPPRESS
+    )
     args = parser.parse_args(argv)
+    if args.measure_build:
+        name, fields = args.measure_build
+        print(json.dumps(_measure_build(name, SimConfig(**json.loads(fields)))))
+        return 0
     names = args.robot or robot_names()
     result = {
         "benchmark": "load",
         "quick": bool(args.quick),
         "python": sys.version.split()[0],
         "machine": platform.machine(),
+        "load_average_1min": round(os.getloadavg()[0], 2),
         "robots": {name: bench_robot(name, args.quick) for name in names},
     }
     print(json.dumps(result))
