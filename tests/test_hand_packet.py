@@ -311,7 +311,7 @@ def test_guard_duplicates_and_old_packets_are_replayed() -> None:
     ev = [(10, 0, 0), (11, 1, 1), (11, 1, 2), (10, 0, 3), (16, 6, 6), (11, 1, 7), (12, 2, 8)]
     verdicts, g = run_guard(ev, window=4)
     # 11 twice, 10 twice, then 11 is 5 behind 16 (outside the window); 12 is 4 behind: late ok.
-    assert verdicts == [None, None, "replayed", "replayed", None, "replayed", None]
+    assert verdicts == [None, None, "replayed", "replayed", None, "replayed", "late"]
     t = g.totals()
     assert (t["lost"], t["reordered"]) == (3, 1)  # 13, 14, 15 missing; 12 filled its gap
 
@@ -319,6 +319,8 @@ def test_guard_duplicates_and_old_packets_are_replayed() -> None:
 def test_guard_window_zero_accepts_only_increasing() -> None:
     verdicts, _ = run_guard([(1, 0, 0), (3, 2, 2), (2, 1, 3), (4, 3, 4)], window=0)
     assert verdicts == [None, None, "replayed", None]
+    verdicts, _ = run_guard([(1, 0, 0), (3, 2, 2), (2, 1, 3), (2, 1, 4)], window=1)
+    assert verdicts == [None, None, "late", "replayed"]
 
 
 def test_guard_stale_packets_by_relative_delay() -> None:

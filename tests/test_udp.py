@@ -208,10 +208,11 @@ async def test_replay_reorder_and_loss_counters(rig: Rig) -> None:
     pk = [ml_packet(1, seq=s, sender_ns=t0 + s * 16_666_667) for s in range(6)]
     await rig.send(pk[0], pk[1], pk[3])
     assert rig.receiver.snapshot()["lost"] == 1
-    await rig.send(pk[2])  # late, inside the window
+    await rig.send(pk[2])  # late, inside the window: fills the gap, not delivered
     snap = rig.receiver.snapshot()
-    assert (snap["lost"], snap["reordered"], snap["accepted"]) == (0, 1, 4)
-    assert rig.hand("right").seq == 2  # the newest to arrive is in the slot
+    assert (snap["lost"], snap["reordered"], snap["accepted"], snap["late"]) == (0, 1, 3, 1)
+    assert snap["dropped"] == 0
+    assert rig.hand("right").seq == 3  # the newer pose stays
     await rig.send(pk[3], pk[0])  # exact replays
     assert rig.receiver.snapshot()["drops"] == {"replayed": 2}
 

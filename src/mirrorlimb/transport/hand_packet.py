@@ -75,6 +75,7 @@ REASONS = (
     "tracking_lost",
     "replayed",
     "stale",
+    "late",
     "source_busy",
 )
 
@@ -305,7 +306,8 @@ class ReplayGuard:
 
     Per (source, hand) stream it keeps the highest sequence number and a bitmap of the
     ``reorder_window`` numbers below it: a number seen before, or older than the window, is
-    ``replayed``. Gaps count as lost; a late packet inside the window fills its gap again.
+    ``replayed``. Gaps count as lost; a late packet inside the window fills its gap again and
+    is reported ``late`` (tolerated, but its pose is older than the one already delivered).
 
     Staleness without synchronised clocks: ``recv_ns - sender_ns`` is the clock offset plus the
     network delay. The stream's baseline is the smallest such value seen (the least-delayed
@@ -369,7 +371,11 @@ class ReplayGuard:
     def check(
         self, source: str, hand_id: int, seq: int, sender_ns: int, recv_ns: int
     ) -> str | None:
-        """None if the packet is fresh (and record it), else the drop reason."""
+        """None if the packet is the stream's newest (and record it), else why not.
+
+        ``"late"``: it arrived after a newer one but inside the window; it fills its gap in the
+        loss count but must not replace the newer pose. ``"replayed"`` or ``"stale"``: drop.
+        """
         key = (source, hand_id)
         st = self.streams.get(key)
         offset = recv_ns - sender_ns
@@ -393,6 +399,8 @@ class ReplayGuard:
             st.seen_bits |= 1 << k
             st.lost -= 1
             st.reordered += 1
+            st.received += 1
+            return "late"
         st.received += 1
         base = st.offset_ns + int(self.DRIFT * (recv_ns - st.offset_at_ns))
         if offset <= base:

@@ -10,7 +10,8 @@ dropped. What it does per datagram, in order:
 2. ``hub.raw("udp", recv_ns, data)`` (the recorder's copy, before any decoding);
 3. decode, authenticate, validate and convert to the robot frame (``hand_packet``);
 4. one source per hand at a time (``source_busy``); MirrorLimb packets: sequence and sender
-   clock checks per (source, hand) (``replayed``, ``stale``), loss from sequence gaps;
+   clock checks per (source, hand) (``replayed``, ``stale``), loss from sequence gaps; a late
+   packet inside the reorder window fills its gap but is not delivered (a newer pose is);
 5. joint validity: a hand whose Wrist or any fingertip is invalid is dropped as
    ``tracking_lost``; any other invalid joint takes its value from the last accepted hand of
    that side (``tracking_lost`` when there is none yet);
@@ -103,6 +104,7 @@ class UdpHandReceiver:
         self.accepted = 0
         self.legacy_accepted = 0
         self.filled_joints = 0
+        self.late = 0
         self.drops: dict[str, int] = {}
 
     # -- lifecycle --------------------------------------------------------------------------
@@ -193,6 +195,9 @@ class UdpHandReceiver:
         else:
             seq = pkt.seq
             verdict = guard.check(source, hand_id, seq, pkt.sender_ns, recv_ns)
+            if verdict == "late":  # tolerated reordering: counted, but a newer pose is in place
+                self.late += 1
+                return False
             if verdict is not None:
                 self._drop(verdict, recv_ns, f"{source}: seq {seq} {verdict}")
                 return False
@@ -230,6 +235,7 @@ class UdpHandReceiver:
             "accepted": self.accepted,
             "legacy_accepted": self.legacy_accepted,
             "filled_joints": self.filled_joints,
+            "late": self.late,
             "drops": dict(self.drops),
             "dropped": sum(self.drops.values()),
             "sequenced_received": totals["received"],
