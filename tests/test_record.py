@@ -573,8 +573,9 @@ def test_sigkill_mid_episode_loses_at_most_about_a_second(tmp_path: Path) -> Non
     assert s["truncated"] and not s["complete"] and s["topics"]["/metrics"]["count"] == len(got)
 
 
-def test_every_truncation_point_reads_a_clean_prefix(tmp_path: Path) -> None:
-    rec = _recorder(tmp_path, chunk_bytes=4096)
+@pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
+def test_every_truncation_point_reads_a_clean_prefix(tmp_path: Path, compression: str) -> None:
+    rec = _recorder(tmp_path, chunk_bytes=4096, compression=compression)
     path = rec.start()
     for i in range(600):
         rec.write("/metrics", i, {"i": i, "pad": "p" * 40})
@@ -582,7 +583,7 @@ def test_every_truncation_point_reads_a_clean_prefix(tmp_path: Path) -> None:
     data = path.read_bytes()
     full = [m["i"] for _, _, m in read_episode(path)]
     cut_file = tmp_path / "cut.mcap"
-    step = max(1, len(data) // 150)
+    step = max(1, len(data) // 80)
     for cut in [*range(8, len(data), step), len(data) - 1]:
         cut_file.write_bytes(data[:cut])
         got = [m["i"] for _, _, m in read_episode(cut_file)]
