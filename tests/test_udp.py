@@ -321,3 +321,30 @@ async def test_stream_real_time_10_s(rig: Rig) -> None:
     snap = rig.receiver.snapshot()
     assert snap["accepted"] == sender.sent >= 1000
     assert snap["lost"] == 0 and snap["dropped"] == 0
+
+
+def test_replay_of_recorded_payloads_gives_the_same_hands() -> None:
+    """What the raw sink recorded, re-injected with its receive times, yields equal samples."""
+    live_hub, replay_hub = InputHub(), InputHub()
+    recorded: list[tuple[str, int, bytes | str]] = []
+    live_hub.raw_sink = lambda src, t, payload: recorded.append((src, t, payload))
+    live = UdpHandReceiver(UdpConfig(allow=("10.0.0.5",)), live_hub, token=TOKEN)
+    replay = UdpHandReceiver(UdpConfig(allow=("10.0.0.5",)), replay_hub, token=TOKEN)
+    t0 = 10**12
+    stream = [ml_packet(1, seq=s, sender_ns=t0 + s * 16 * MS) for s in (0, 1, 3, 2, 3)]
+    stream.insert(2, b"junk")
+    live_out = [
+        live.handle_datagram(pkt, ("10.0.0.5", 5000), t0 + i * 16 * MS)
+        for i, pkt in enumerate(stream)
+    ]
+    live.handle_datagram(ml_packet(1, seq=9), ("10.0.0.6", 5000), t0 + 99 * MS)  # not allowed
+    assert len(recorded) == len(stream)
+    replay_out = [replay.replay_datagram(p, t) for _, t, p in recorded if isinstance(p, bytes)]
+    assert replay_out == live_out == [True, True, False, True, False, False]
+    a, b = live_hub.hand["right"].get(), replay_hub.hand["right"].get()
+    assert a is not None and b is not None
+    assert (a.seq, a.recv_ns) == (b.seq, b.recv_ns)
+    np.testing.assert_array_equal(a.frame.joint_positions, b.frame.joint_positions)
+    live_drops = dict(live.snapshot()["drops"])
+    live_drops.pop("not_allowed")
+    assert live_drops == replay.snapshot()["drops"] == {"bad_length": 1, "replayed": 1}

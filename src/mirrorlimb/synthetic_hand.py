@@ -34,6 +34,7 @@ from numpy.typing import NDArray
 from mirrorlimb import frames
 from mirrorlimb.rotations import F64, matrix_from_xyzw, xyzw_from_matrix
 from mirrorlimb.schema import NUM_JOINTS, OPENXR_JOINT_NAMES, PALM, WRIST
+from mirrorlimb.transport import hand_packet
 
 log = logging.getLogger(__name__)
 
@@ -322,13 +323,10 @@ class SyntheticHandSender:
         script: HandScript | None = None,
         clock_ns: Callable[[], int] = time.monotonic_ns,
     ) -> None:
-        from mirrorlimb.transport import hand_packet  # the codec imports nothing from here
-
         if not legacy and not token:
             raise ValueError("a token is needed for MirrorLimb packets (or use legacy=True)")
         if not 1.0 <= rate_hz <= 1000.0:
             raise ValueError(f"rate_hz must be in [1, 1000], got {rate_hz}")
-        self._codec = hand_packet
         self._addr = (host, port)
         self._key = b"" if legacy else hand_packet.derive_key(token)
         self._legacy = legacy
@@ -350,13 +348,13 @@ class SyntheticHandSender:
             q_unity = frames.robot_to_unity_quat(q_robot)
             hand_id = 0 if side == "left" else 1
             if self._legacy:
-                out.append(self._codec.encode_legacy(hand_id, p_unity, q_unity))
+                out.append(hand_packet.encode_legacy(hand_id, p_unity, q_unity))
             else:
                 seq = self._seq[side]
                 self._seq[side] = seq + 1
                 out.append(
-                    self._codec.encode_mirrorlimb(
-                        hand_id, seq, sender_ns, p_unity, q_unity, self._codec.ALL_VALID, self._key
+                    hand_packet.encode_mirrorlimb(
+                        hand_id, seq, sender_ns, p_unity, q_unity, hand_packet.ALL_VALID, self._key
                     )
                 )
         return out

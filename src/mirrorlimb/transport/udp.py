@@ -47,6 +47,7 @@ from mirrorlimb.transport.streams import InputHub, RateLimitedLog, Sample
 log = logging.getLogger(__name__)
 
 RAW_SOURCE = "udp"
+REPLAY_SOURCE = "udp:replay"
 STATS_NAME = "udp_hand"
 _HAND_IDS = ("udp-left", "udp-right")
 _MAX_CACHED_SOURCES = 256
@@ -180,6 +181,19 @@ class UdpHandReceiver:
             self._drop("not_allowed", recv_ns, f"source {host} is not in udp.allow")
             return False
         self._hub.raw(RAW_SOURCE, recv_ns, data)
+        return self._handle(data, source, recv_ns)
+
+    def replay_datagram(self, data: bytes, recv_ns: int) -> bool:
+        """Re-inject a recorded payload (``/input/raw``, source ``"udp"``) at its ``recv_ns``.
+
+        The recording holds no source address: every payload counts as one source,
+        ``REPLAY_SOURCE``; the allow-list (already applied when recording) and the raw sink
+        are skipped. Otherwise exactly the live path, so the same payloads give the same hands.
+        """
+        self.datagrams += 1
+        return self._handle(data, REPLAY_SOURCE, recv_ns)
+
+    def _handle(self, data: bytes, source: str, recv_ns: int) -> bool:
         try:
             pkt = decode_packet(data, self._key, self._legacy)
         except ProtocolError as exc:
