@@ -10,6 +10,8 @@ home posture and is warm started with its own previous output. Accuracy is measu
 Pinocchio FK on each output; a frame counts as converged below 1 mm and 1 degree. Times are
 wall clock (perf_counter) around each both-arm call, plus the thread's CPU time for the same call
 (a shared machine inflates wall-clock tails; CPU time shows what the solver itself costs).
+``limit_violations`` counts output joint values beyond a limit by more than 1e-9 rad (summed over
+ticks); ``limit_violation_max_rad`` is the largest overshoot (<= 0 when none).
 """
 
 from __future__ import annotations
@@ -102,6 +104,7 @@ def run_method(
     pos_err: dict[str, list[float]] = {a.name: [] for a in arms}
     rot_err: dict[str, list[float]] = {a.name: [] for a in arms}
     violations = 0
+    worst_violation = 0.0
     nonfinite = 0
     for targets in seq:
         c0 = time.thread_time_ns()
@@ -113,6 +116,7 @@ def run_method(
             nonfinite += 1
             q_new = q
         violations += int(np.sum((q_new < lo - LIMIT_EPS_RAD) | (q_new > hi + LIMIT_EPS_RAD)))
+        worst_violation = max(worst_violation, float(np.max(lo - q_new)), float(np.max(q_new - hi)))
         q = q_new
         pin.framesForwardKinematics(model, data, q)
         for a in arms:
@@ -152,6 +156,7 @@ def run_method(
         "rot_err_deg_p50": round(float(np.rad2deg(np.percentile(re, 50))), 4),
         "rot_err_deg_p99": round(float(np.rad2deg(np.percentile(re, 99))), 4),
         "limit_violations": violations,
+        "limit_violation_max_rad": float(f"{worst_violation:.3g}"),
         "nonfinite_outputs": nonfinite,
         "relocations": {
             "events": n_events,
