@@ -8,6 +8,7 @@ import itertools
 import numpy as np
 import pytest
 
+from mirrorlimb import frames
 from mirrorlimb.config import UdpConfig
 from mirrorlimb.rotations import matrix_from_xyzw, xyzw_from_rotvec
 from mirrorlimb.schema import PALM, WRIST
@@ -199,3 +200,16 @@ async def test_legacy_sender() -> None:
         await receiver.close()
     assert receiver.legacy_accepted >= 4
     assert hub.hand["left"].get() is not None and hub.hand["right"].get() is not None
+
+
+def test_in_unity_frame_joints_point_plus_z_along_bones_plus_y_back() -> None:
+    """Re-expressed in Unity's frame (what the headset sends), XR Hands' convention holds."""
+    pos, quat = hand_joints("right", PRESETS["open"], *random_wrist(11))
+    pu = frames.robot_to_unity_position(pos)
+    Ru = matrix_from_xyzw(frames.robot_to_unity_quat(quat))
+    for a, b in itertools.pairwise(chain("index")):
+        bone = (pu[b] - pu[a]) / np.linalg.norm(pu[b] - pu[a])
+        assert Ru[a][:, 2] @ bone == pytest.approx(1.0, abs=1e-9)  # local +Z to the fingertip
+    wrist_back = Ru[WRIST][:, 1]  # local +Y out of the back of the hand
+    back_robot = matrix_from_xyzw(quat[WRIST])[:, 2]
+    np.testing.assert_allclose(frames.unity_to_robot_position(wrist_back), back_robot, atol=1e-12)
