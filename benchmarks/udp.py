@@ -26,6 +26,7 @@ import sys
 import textwrap
 import time
 import timeit
+from collections.abc import Callable
 
 import numpy as np
 
@@ -59,21 +60,22 @@ SENDER = textwrap.dedent(
 )
 
 
-def time_us(fn: object, number: int, repeat: int) -> float:
-    runs = timeit.repeat(fn, number=number, repeat=repeat)  # type: ignore[arg-type]
-    return statistics.median(runs) / number * 1e6
+def time_us(fn: Callable[[], object], number: int, repeat: int) -> dict[str, float]:
+    """Per-call time (us): the best run (least disturbed by other load) and the median run."""
+    runs = [r / number * 1e6 for r in timeit.repeat(fn, number=number, repeat=repeat)]
+    return {"min": round(min(runs), 2), "median": round(statistics.median(runs), 2)}
 
 
-def bench_decode(quick: bool) -> dict[str, float]:
+def bench_decode(quick: bool) -> dict[str, dict[str, float]]:
     key = hp.derive_key(TOKEN)
     p, q = hand_joints("right", PRESETS["relaxed"], np.array([0.4, -0.2, 1.0]))
     pu, qu = frames.robot_to_unity_position(p), frames.robot_to_unity_quat(q)
     ml = hp.encode_mirrorlimb(1, 1, 1, pu, qu, hp.ALL_VALID, key)
     legacy = hp.encode_legacy(1, pu, qu)
-    n, r = (2000, 5) if quick else (20000, 7)
+    n, r = (2000, 7) if quick else (10000, 15)
     return {
-        "mirrorlimb_v1": round(time_us(lambda: hp.decode_packet(ml, key, False), n, r), 2),
-        "legacy": round(time_us(lambda: hp.decode_packet(legacy, key, True), n, r), 2),
+        "mirrorlimb_v1": time_us(lambda: hp.decode_packet(ml, key, False), n, r),
+        "legacy": time_us(lambda: hp.decode_packet(legacy, key, True), n, r),
     }
 
 
