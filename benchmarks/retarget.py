@@ -60,24 +60,37 @@ def tip_err_m(rt: DexRetargeter, q: np.ndarray, q_true: np.ndarray) -> float:
     return float(np.linalg.norm(d, axis=1).max())
 
 
-def run_tracking(rt: DexRetargeter, frames: list[Any]) -> dict[str, Any]:
-    rt.reset()
-    times_us, errs, iters = [], [], []
-    for q_true, pos, quat in frames:
-        t0 = time.perf_counter_ns()
-        res = rt.step(pos, quat)
-        times_us.append((time.perf_counter_ns() - t0) / 1e3)
-        errs.append(tip_err_m(rt, res.q_rad, q_true))
-        iters.append(res.iterations)
+def run_tracking(rt: DexRetargeter, frames: list[Any], repeats: int) -> dict[str, Any]:
+    """Warm-started pass(es) over ``frames``; the same deterministic work each pass.
+
+    ``us_*`` come from the first pass; ``us_*_best_of_n`` take each frame's fastest pass,
+    which removes most preemption noise on a shared machine.
+    """
+    passes = []
+    for _ in range(repeats):
+        rt.reset()
+        times_us, errs, iters = [], [], []
+        for q_true, pos, quat in frames:
+            t0 = time.perf_counter_ns()
+            res = rt.step(pos, quat)
+            times_us.append((time.perf_counter_ns() - t0) / 1e3)
+            errs.append(tip_err_m(rt, res.q_rad, q_true))
+            iters.append(res.iterations)
+        passes.append(times_us)
+    best = np.min(np.asarray(passes), axis=0).tolist()
+    first = passes[0]
     return {
-        "us_p50": round(pct(times_us, 50), 1),
-        "us_p99": round(pct(times_us, 99), 1),
-        "us_max": round(max(times_us), 1),
+        "us_p50": round(pct(first, 50), 1),
+        "us_p99": round(pct(first, 99), 1),
+        "us_max": round(max(first), 1),
+        f"us_p50_best_of_{repeats}": round(pct(best, 50), 1),
+        f"us_p99_best_of_{repeats}": round(pct(best, 99), 1),
         "tip_err_mm_p50": round(pct(errs, 50) * 1e3, 4),
         "tip_err_mm_p95": round(pct(errs, 95) * 1e3, 4),
         "tip_err_mm_max": round(max(errs) * 1e3, 3),
         "iterations_mean": round(float(np.mean(iters)), 2),
         "iterations_max": int(max(iters)),
+        "restarts": rt.restart_count,
     }
 
 
@@ -157,6 +170,7 @@ def main() -> int:
     ap.add_argument("--robot", default="g1_dex")
     args = ap.parse_args()
     n_track, n_cold, n_preset = (300, 100, 180) if args.quick else (3000, 1000, 1260)
+    repeats = 3
 
     robot = load_robot(args.robot)
     cfg = RetargetConfig(hand_scale=SCALE)
@@ -178,8 +192,8 @@ def main() -> int:
         rng = np.random.default_rng(0 if hand.name == "left" else 1)
         rt = DexRetargeter(robot.pin_model, hand, cfg)
         frames = trajectory(rt, n_track, rng)
-        tracking = run_tracking(rt, frames)
-        tracking_no_pinch = run_tracking(DexRetargeter(robot.pin_model, hand, no_pinch), frames)
+        tracking = run_tracking(rt, frames, repeats)
+        tracking_no_pinch = run_tracking(DexRetargeter(robot.pin_model, hand, no_pinch), frames, 1)
         cold = run_cold(DexRetargeter(robot.pin_model, hand, no_pinch), n_cold, rng)
         presets = run_presets(
             DexRetargeter(robot.pin_model, hand, RetargetConfig()), hand.name, n_preset
@@ -188,6 +202,7 @@ def main() -> int:
             "frames": n_track,
             "us_p50": tracking["us_p50"],
             "us_p99": tracking["us_p99"],
+            "us_p99_best_of_3": tracking["us_p99_best_of_3"],
             "tip_err_mm_p50": tracking_no_pinch["tip_err_mm_p50"],
             "tip_err_mm_p95": tracking_no_pinch["tip_err_mm_p95"],
             "tracking": tracking,

@@ -75,7 +75,7 @@ _LAMBDA_MIN = 1e-12
 _RESTART_PAUSE = 8
 _RESTART_PAUSE_MAX = 512
 _COST_REL_TOL = 1e-4  # relative cost decrease below which the optimiser stops
-_COST_DONE = 0.5 * 1e-5**2  # cost of a 10 um tip error: nothing left to gain
+_COST_DONE = 0.5 * 5e-5**2  # cost of a 50 um tip error: nothing left to gain
 _LAMBDA_MAX = 1e3
 _SCALE_MIN = 0.2
 _SCALE_MAX = 5.0
@@ -195,6 +195,7 @@ class DexRetargeter:
         self._perm = np.array(
             [self._m.idx_qs[self._m.getJointId(name)] for name in hand.joint_names], dtype=np.intp
         )
+        self._perm_identity = bool(np.array_equal(self._perm, np.arange(n)))
         self.lower_rad: F64 = np.array(self._m.lowerPositionLimit[self._perm], dtype=np.float64)
         self.upper_rad: F64 = np.array(self._m.upperPositionLimit[self._perm], dtype=np.float64)
         if not (np.all(np.isfinite(self.lower_rad)) and np.all(np.isfinite(self.upper_rad))):
@@ -280,9 +281,10 @@ class DexRetargeter:
         self._q = self._seeds[0].copy()
         self._q_try = self._q.copy()
         self._targets = np.zeros((3, 3))  # model frame
-        self._tips = np.zeros((3, 3))
-        self._err = [np.zeros(9), np.zeros(9)]
+        self._err3 = [np.zeros((3, 3)), np.zeros((3, 3))]
+        self._err = [e.reshape(9) for e in self._err3]  # views
         self._jt = [np.zeros((9, n)), np.zeros((9, n))]
+        self._jt_rows = [[jt[3 * k : 3 * k + 3] for k in range(3)] for jt in self._jt]  # views
         self._we = [np.zeros(9), np.zeros(9)]
         self._tips_h = np.zeros((3, 3))
         self._lo_list: list[float] = self._lo_m.tolist()
@@ -297,6 +299,7 @@ class DexRetargeter:
         self._W = self._W_base.copy()
         self._b = np.zeros(9)
         self._c0 = 0.0
+        self._beta = 0.0
         self._last = RetargetResult(self.open_q_rad.copy(), 0.0, 0, 0.0)
         self.held_count = 0
         """Steps whose input was not finite or degenerate (the last output was held)."""
@@ -487,8 +490,8 @@ class DexRetargeter:
                     self._restart_failures = 0
                     self._restart_wait = self._restart_pause
                     self._restart_pause = min(2 * self._restart_pause, _RESTART_PAUSE_MAX)
-        q_hand = self._q[self._perm]
-        if not np.isfinite(q_hand).all():  # cannot happen with finite input; never emit NaN
+        q_hand = self._q.copy() if self._perm_identity else self._q[self._perm]
+        if not math.isfinite(float(q_hand.sum())):  # cannot happen with finite input
             self._q[self._perm] = self._last.q_rad
             return self._hold()
         self._last = RetargetResult(q_hand, err, iters, beta)
@@ -511,7 +514,7 @@ class DexRetargeter:
         W = self._W
         lo_l, hi_l = self._lo_list, self._hi_list
         n = self._perm.size
-        diag = slice(None, None, n + 1)
+        diag_step = n + 1
         cur, alt = 0, 1
         cost = self._evaluate(q, cur)
         lam = cfg.damping
@@ -534,7 +537,7 @@ class DexRetargeter:
                 H[:, pinned] = 0.0
                 g[pinned] = 0.0
                 H[pinned, pinned] = 1.0
-            H.flat[diag] += lam
+            H.ravel()[::diag_step] += lam  # H is a fresh contiguous array: ravel is a view
             _, dq, info = _dposv(H, g)
             if info != 0:
                 break
@@ -569,6 +572,9 @@ class DexRetargeter:
 
     def _set_weights(self, beta: float) -> None:
         """Cost weights for this step: 0.5 e'We + b'e + c0 with e = tips - targets (9,)."""
+        if beta == 0.0 and self._beta == 0.0:
+            return  # no pinch, as in the previous step: W = W_base, b = 0, c0 = 0 already
+        self._beta = beta
         wp2 = self.cfg.pinch_weight * beta
         np.multiply(self._W_pinch, wp2, out=self._W)
         self._W += self._W_base
@@ -585,15 +591,16 @@ class DexRetargeter:
         """
         m, d = self._m, self._d
         pin.computeJointJacobians(m, d, q)
-        e, jt = self._err[slot], self._jt[slot]
-        tips = self._tips
+        e3, jt = self._err3[slot], self._jt_rows[slot]
         for k, fid in enumerate(self._tip_fids):
-            tips[k] = _update_frame(m, d, fid).translation
-            jt[3 * k : 3 * k + 3] = _frame_jacobian(m, d, fid, _LWA)[:3]
-        np.subtract(tips, self._targets, out=tips)
-        e[:] = tips.ravel()
+            e3[k] = _update_frame(m, d, fid).translation
+            jt[k][:] = _frame_jacobian(m, d, fid, _LWA)[:3]
+        e3 -= self._targets
+        e = self._err[slot]
         We = self._we[slot]
         np.matmul(self._W, e, out=We)
+        if self._beta == 0.0:  # b = 0, c0 = 0
+            return 0.5 * float(e @ We)
         cost = 0.5 * float(e @ We) + 0.5 * float(self._b @ e) + self._c0
         We += self._b
         return cost
