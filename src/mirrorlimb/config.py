@@ -234,7 +234,7 @@ class RetargetConfig:
         1e-4, lo=1e-9, hi=1.0, doc="initial Levenberg-Marquardt damping, m^2/rad^2"
     )
     step_tol_rad: float = _f(
-        1e-4, lo=1e-9, hi=0.1, doc="the optimiser stops when no joint step exceeds this"
+        5e-4, lo=1e-9, hi=0.1, doc="the optimiser stops when no joint step exceeds this"
     )
     restart_tol_m: float = _f(
         0.002, lo=0.0, hi=1.0,
