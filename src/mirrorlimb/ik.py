@@ -183,7 +183,6 @@ class _Arm:
         self.dq = np.zeros(n)
         self.q = np.zeros(n)
         self.best_q = np.zeros(n)
-        self.eye6 = np.eye(6)
         self.tmp6 = np.zeros(6)
         self.tmpn = np.zeros(n)
         self.qn = np.zeros(n)
