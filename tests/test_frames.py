@@ -158,3 +158,16 @@ def test_matrix_quaternion_round_trip(q: np.ndarray) -> None:
     # q and -q are the same rotation: compare up to sign.
     back = xyzw_from_matrix(matrix_from_xyzw(q))
     assert abs(float(np.dot(back, q))) == pytest.approx(1.0, abs=1e-9)
+
+
+@settings(max_examples=100, deadline=None)
+@given(quats, quats, arrays(np.float64, 3, elements=st.floats(-3, 3, allow_nan=False)))
+def test_single_quaternion_fast_paths_match_batched(
+    a: np.ndarray, b: np.ndarray, v: np.ndarray
+) -> None:
+    from mirrorlimb.rotations import rotvec_from_xyzw
+
+    np.testing.assert_allclose(multiply_xyzw(a, b), multiply_xyzw(a[None], b[None])[0], atol=1e-12)
+    np.testing.assert_allclose(normalize_xyzw(-a), normalize_xyzw((-a)[None])[0], atol=1e-12)
+    np.testing.assert_allclose(rotvec_from_xyzw(a), rotvec_from_xyzw(a[None])[0], atol=1e-9)
+    np.testing.assert_allclose(xyzw_from_rotvec(v), xyzw_from_rotvec(v[None])[0], atol=1e-12)

@@ -7,6 +7,8 @@ of shape ``(..., 4)`` / ``(..., 3, 3)`` and return new arrays.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -18,6 +20,12 @@ IDENTITY_XYZW: F64 = np.array([0.0, 0.0, 0.0, 1.0])
 def normalize_xyzw(q_xyzw: NDArray[np.floating]) -> F64:
     """Unit quaternion(s) with w >= 0 (one canonical sign)."""
     q = np.asarray(q_xyzw, dtype=np.float64)
+    if q.shape == (4,):  # fast path for the per-tick single quaternion
+        x, y, z, w = q.tolist()
+        n = math.sqrt(x * x + y * y + z * z + w * w)
+        if w < 0.0:
+            n = -n
+        return np.array([x / n, y / n, z / n, w / n])
     q = q / np.linalg.norm(q, axis=-1, keepdims=True)
     out: F64 = np.where(q[..., 3:4] < 0.0, -q, q)
     return out
@@ -105,6 +113,17 @@ def multiply_xyzw(a_xyzw: NDArray[np.floating], b_xyzw: NDArray[np.floating]) ->
     """Hamilton product ``a * b`` (rotation b first, then a)."""
     a = np.asarray(a_xyzw, dtype=np.float64)
     b = np.asarray(b_xyzw, dtype=np.float64)
+    if a.shape == (4,) and b.shape == (4,):
+        ax, ay, az, aw = a.tolist()
+        bx, by, bz, bw = b.tolist()
+        return np.array(
+            [
+                aw * bx + ax * bw + ay * bz - az * by,
+                aw * by - ax * bz + ay * bw + az * bx,
+                aw * bz + ax * by - ay * bx + az * bw,
+                aw * bw - ax * bx - ay * by - az * bz,
+            ]
+        )
     ax, ay, az, aw = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
     bx, by, bz, bw = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
     return np.stack(
@@ -128,6 +147,11 @@ def conjugate_xyzw(q_xyzw: NDArray[np.floating]) -> F64:
 def xyzw_from_rotvec(rotvec: NDArray[np.floating]) -> F64:
     """Quaternion of a rotation vector (axis * angle, rad)."""
     v = np.asarray(rotvec, dtype=np.float64)
+    if v.shape == (3,):
+        x, y, z = v.tolist()
+        ang = math.sqrt(x * x + y * y + z * z)
+        k = math.sin(0.5 * ang) / ang if ang > 1e-12 else 0.5
+        return np.array([x * k, y * k, z * k, math.cos(0.5 * ang)])
     angle = np.linalg.norm(v, axis=-1, keepdims=True)
     half = 0.5 * angle
     # sin(half)/angle -> 0.5 as angle -> 0
@@ -138,6 +162,11 @@ def xyzw_from_rotvec(rotvec: NDArray[np.floating]) -> F64:
 def rotvec_from_xyzw(q_xyzw: NDArray[np.floating]) -> F64:
     """Rotation vector (axis * angle, angle in [0, pi]) of unit quaternion(s)."""
     q = normalize_xyzw(q_xyzw)
+    if q.shape == (4,):
+        x, y, z, w = q.tolist()
+        sn = math.sqrt(x * x + y * y + z * z)
+        k = 2.0 * math.atan2(sn, w) / sn if sn > 1e-12 else 2.0
+        return np.array([x * k, y * k, z * k])
     v = q[..., :3]
     s = np.linalg.norm(v, axis=-1, keepdims=True)
     angle = 2.0 * np.arctan2(s, q[..., 3:4])

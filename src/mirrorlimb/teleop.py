@@ -71,9 +71,9 @@ class ArmIntent:
 
     ``target_pos_m`` / ``target_quat_xyzw`` are valid when ``has_target``; ``fresh`` says a new
     input sample arrived this tick (the gate sees only fresh samples). ``theta`` holds the
-    operator's raw angles for the gate's layer 3: in handle mode the controller's rotation
-    vector relative to the engage point (rad) and the closure input; in hand mode left empty
-    here and computed from ``hand_joints_m`` by the caller. ``home`` asks for a slow move home.
+    operator's raw angles for the arm gate's layer 3: the input's rotation vector relative to
+    the engage point (rad) and, in handle mode, the closure input (0 in hand mode; finger
+    angles go to the hand gate, computed from ``hand_joints_m``). ``home`` asks for a slow move home.
     """
 
     source: Source = Source.NONE
@@ -84,6 +84,7 @@ class ArmIntent:
     target_quat_xyzw: F64 = field(default_factory=lambda: np.array([0.0, 0.0, 0.0, 1.0]))
     closure: float = 0.0
     hand_joints_m: F64 | None = None
+    hand_quats_xyzw: F64 | None = None
     theta: F64 = field(default_factory=lambda: np.zeros(4))
     home: bool = False
     events: list[Event] = field(default_factory=list)
@@ -170,6 +171,7 @@ class ArmTeleop:
         it.home = False
         it.engaged_changed = False
         it.hand_joints_m = None
+        it.hand_quats_xyzw = None
         source = self._pick_source(handle, hand)
         if source is not self._last_source and it.engaged:
             # switching input device mid-engagement: re-anchor so nothing jumps
@@ -350,4 +352,7 @@ class ArmTeleop:
         if it.engaged:
             self._follow(pos, quat)
             it.hand_joints_m = hand.joint_positions
-        it.theta[:] = 0.0
+            it.hand_quats_xyzw = hand.joint_orientations_xyzw
+        rel = multiply_xyzw(quat, conjugate_xyzw(self._anchor_in_quat))
+        it.theta[:3] = rotvec_from_xyzw(rel)
+        it.theta[3] = 0.0
