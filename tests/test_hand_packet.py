@@ -10,6 +10,8 @@ from typing import Any
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from mirrorlimb import frames
 from mirrorlimb.errors import ConfigError, ProtocolError
@@ -361,3 +363,30 @@ def test_guard_one_source_per_hand() -> None:
     assert not g.claim("b", 1, 5 * MS)
     assert g.claim("b", 0, 5 * MS)  # the other hand is free
     assert g.claim("b", 1, 1001 * MS)  # "a" went silent
+
+
+# --- fuzz -----------------------------------------------------------------------------------
+
+
+def authentic(b: bytes) -> bytes:
+    """A signed v1 packet with a valid header around arbitrary sequence, time and float bytes."""
+    head = hp.MAGIC + bytes((1, 1, 0, 0)) + b[:16] + struct.pack("<I", hp.ALL_VALID)
+    return resign(bytearray(head + b[16:] + bytes(hp.TAG_SIZE)))
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.one_of(
+        st.binary(min_size=hp.LEGACY_SIZE, max_size=hp.LEGACY_SIZE),
+        st.binary(min_size=hp.BODY_SIZE - 12, max_size=hp.BODY_SIZE - 12).map(authentic),
+        st.binary(max_size=2000),
+    )
+)
+def test_arbitrary_bytes_decode_or_raise_protocol_error(data: bytes) -> None:
+    """Random floats (huge, subnormal, NaN, inf) in an authentic packet: never another error."""
+    try:
+        pkt = hp.decode_packet(data, KEY, legacy_ok=True)
+    except ProtocolError as e:
+        assert e.reason in hp.REASONS
+    else:
+        assert np.isfinite(pkt.joints_robot).all()
