@@ -109,6 +109,7 @@ class FakeSolution(NamedTuple):
     iterations: int
     restarted: bool
     held: bool
+    solve_ns: int
 
 
 class FakeIkResult(NamedTuple):
@@ -262,7 +263,7 @@ def test_message_forms_nonfinite_and_unserialisable(rec: Recorder) -> None:
     assert rec.write("/metrics", 2, {"input_age_ms": float("nan"), "ok_ms": 1.0})
     ik = FakeIkResult(
         q_rad=np.array([0.25, np.inf]),
-        arms={"left": FakeSolution(False, math.inf, math.inf, 9, True, True)},
+        arms={"left": FakeSolution(False, math.inf, math.inf, 9, True, True, 1_400_000)},
         solve_ns=1_500_000,
     )
     assert rec.write("/ik", 3, partial(ms.ik_message, ik))  # deferred builder
@@ -297,6 +298,7 @@ def test_message_forms_nonfinite_and_unserialisable(rec: Recorder) -> None:
                         "iterations": 9,
                         "restarted": True,
                         "held": True,
+                        "solve_ns": 1_400_000,
                     }
                 },
             },
@@ -609,7 +611,8 @@ def _small_episode(rec: Recorder) -> Path:
         if reason:  # a hold without input: no layer evaluated, none failed
             msg.update(execute=False, **{f"{layer}_pass": None for layer in LAYERS})
         rec.write("/gate", t, msg)
-        rec.write("/ik", t, {"q": [0.0], "solve_time_ms": 0.5})
+        arms = {"right": {"converged": True, "iterations": 2, "solve_ns": 400_000}}
+        rec.write("/ik", t, {"q": [0.0], "solve_time_ms": 0.5, "arms": arms})
         rec.write("/metrics", t, {"tick_duration_ms": 1.0, "input_to_command_ms": 10.0 + k % 3})
     rec.stop()
     return path
@@ -635,6 +638,7 @@ def test_info_prints_duration_topics_gate_layers_latency(
     assert s["topics"]["/gate"]["count"] == 100
     assert s["latency_ms"]["metrics.input_to_command_ms"]["max"] == 12.0
     assert s["latency_ms"]["ik.solve_time_ms"]["p50"] == 0.5
+    assert s["latency_ms"]["ik.right.solve_time_ms"]["max"] == 0.4
 
     assert cli.main(["info", "--json", str(path)]) == 0
     assert json.loads(capsys.readouterr().out)["gate"]["rejected"] == 12

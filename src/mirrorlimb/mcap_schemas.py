@@ -231,6 +231,7 @@ IK_ARM: Final[JsonSchema] = {
         "iterations": {"type": "integer", "minimum": 0},
         "restarted": {"type": "boolean"},
         "held": {"type": "boolean"},
+        "solve_ns": {"type": "integer", "minimum": 0, "description": "this arm's solve time"},
     },
     "required": ["converged", "iterations"],
 }

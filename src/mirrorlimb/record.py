@@ -34,7 +34,7 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
-from typing import IO, Any, Final
+from typing import IO, Any, Final, TypeGuard
 
 import numpy as np
 from mcap.exceptions import McapError
@@ -718,6 +718,10 @@ def image_bytes(message: Mapping[str, Any]) -> bytes:
     return base64.b64decode(message["data"])
 
 
+def _is_number(v: Any) -> TypeGuard[float]:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
 def _percentiles(values: list[float]) -> dict[str, float]:
     arr = np.asarray(values, dtype=np.float64)
     return {
@@ -735,7 +739,8 @@ def summarize(path: str | Path) -> dict[str, Any]:
     (a layer failed: some ``*_pass`` is false, or ``finite`` is false), rejections per layer
     (``l1``, ``l2``, ``l3``, ``l4``, ``jump_pos``, ``finite``) and decisions per ``reason``;
     latency summaries in
-    ms: ``/ik`` ``solve_time_ms`` and every ``*_ms`` number in ``/metrics`` (e.g.
+    ms: ``/ik`` ``solve_time_ms`` (and per arm from ``arms.<arm>.solve_ns``) and every
+    ``*_ms`` number in ``/metrics`` (e.g.
     ``input_to_command_ms``). Works on truncated files (``truncated`` is then True).
     """
     reader = _open_reader(path)
@@ -791,16 +796,17 @@ def summarize(path: str | Path) -> dict[str, Any]:
                     gate_by_layer[name] = gate_by_layer.get(name, 0) + 1
         elif topic == "/ik":
             v = msg.get("solve_time_ms")
-            if isinstance(v, (int, float)) and math.isfinite(v):
+            if _is_number(v):
                 latency.setdefault("ik.solve_time_ms", []).append(float(v))
+            arms = msg.get("arms")
+            if isinstance(arms, dict):
+                for arm, sol in arms.items():
+                    ns = sol.get("solve_ns") if isinstance(sol, dict) else None
+                    if _is_number(ns):
+                        latency.setdefault(f"ik.{arm}.solve_time_ms", []).append(ns / 1e6)
         else:
             for key, v in msg.items():
-                if (
-                    key.endswith("_ms")
-                    and isinstance(v, (int, float))
-                    and not isinstance(v, bool)
-                    and math.isfinite(v)
-                ):
+                if key.endswith("_ms") and _is_number(v):
                     latency.setdefault(f"metrics.{key}", []).append(float(v))
     for st in topics.values():
         span_s = (st["last_ns"] - st["first_ns"]) / 1e9
