@@ -102,12 +102,17 @@ function fmt(v) {
 function renderStatus(s) {
   $('robot').textContent = fmt(s.robot && s.robot.name !== undefined ? s.robot.name : s.robot);
   $('recording').textContent = fmt(s.recording && s.recording.state !== undefined ? s.recording.state : s.recording);
-  const rows = [];
   const streams = Object.assign({}, s.streams || {}, (s.web && s.web.streams) || {});
-  for (const [name, st] of Object.entries(streams)) {
-    rows.push(`<tr><td>${name}</td><td>${st.rate_hz}</td><td>${st.frames}</td><td>${st.dropped}</td></tr>`);
-  }
-  $('streams').innerHTML = rows.join('');
+  const rows = Object.entries(streams).map(([name, st]) => {
+    const tr = document.createElement('tr');
+    for (const v of [name, st.rate_hz, st.frames, st.dropped]) {
+      const td = document.createElement('td');
+      td.textContent = fmt(v);
+      tr.appendChild(td);
+    }
+    return tr;
+  });
+  $('streams').replaceChildren(...rows);
   if (s.engaged && typeof s.engaged === 'object') {
     for (const arm of ['left', 'right']) {
       if (typeof s.engaged[arm] === 'boolean') state.engaged[arm] = s.engaged[arm];
