@@ -467,9 +467,12 @@ class DexRetargeter:
         # next seed, kept only if it at least halves the cost (no flicker between near-equal
         # poses). After a whole round of seeds without a gain (targets out of reach), restarts
         # pause, for twice as long after each such round.
+        # The pinch prior moves tips off their targets on purpose: no restarts while it acts.
         err = self._frame_err(slot)
         if cfg.restart_tol_m <= 0.0 or err <= cfg.restart_tol_m:
             self._restart_pause = _RESTART_PAUSE
+        elif beta > 0.0:
+            pass
         elif self._restart_wait > 0:
             self._restart_wait -= 1
         else:
