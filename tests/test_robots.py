@@ -257,3 +257,26 @@ def test_a_robot_is_just_a_folder_on_the_search_path(
     pd = r.pin_model.createData()
     pin.framesForwardKinematics(r.pin_model, pd, r.q_home_rad)
     assert pd.oMf[r.pin_model.getFrameId("right_ee")].translation[1] == pytest.approx(0.5, abs=1e-6)
+
+
+def test_scene_fragment_names_are_kept_and_checked(
+    loaded: dict[str, tuple[Robot, mujoco.MjModel]], tmp_path: Path
+) -> None:
+    _, m = loaded["panda"]
+    for obj, name in (
+        (mujoco.mjtObj.mjOBJ_BODY, "box_red"),
+        (mujoco.mjtObj.mjOBJ_GEOM, "table_top"),
+        (mujoco.mjtObj.mjOBJ_MATERIAL, "table_wood"),
+        (mujoco.mjtObj.mjOBJ_JOINT, "can_blue"),
+    ):
+        assert mujoco.mj_name2id(m, obj, name) >= 0, name
+    folder = tmp_path / "panda_bad_scene"
+    shutil.copytree(robots.robot_defs_dir() / "panda", folder)
+    scene = folder / "scene.xml"
+    scene.write_text(
+        scene.read_text().replace(
+            "</worldbody>", '</worldbody><actuator><motor joint="can_blue"/></actuator>'
+        )
+    )
+    with pytest.raises(RobotError, match="actuators"):
+        load_robot_dir(folder).build_mjmodel()

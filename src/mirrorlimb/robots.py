@@ -17,7 +17,6 @@ Joint order everywhere (commands, measured state) is ``Robot.joint_names`` = Pin
 
 from __future__ import annotations
 
-import contextlib
 import math
 import os
 import re
@@ -25,9 +24,8 @@ import sys
 import sysconfig
 import threading
 import tomllib
-import warnings
 import xml.etree.ElementTree as ET
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -763,8 +761,39 @@ class Robot:
                 )
             else:
                 geom.contype, geom.conaffinity = COL_STATIC, COL_OBJECT | COL_ARM
-        frame = spec.worldbody.add_frame()
-        spec.attach(scene, prefix="", frame=frame)
+        unsupported = [
+            kind
+            for kind in (
+                "actuators",
+                "sensors",
+                "tendons",
+                "equalities",
+                "keys",
+                "pairs",
+                "excludes",
+            )
+            if len(getattr(scene, kind))
+        ]
+        if unsupported:
+            raise RobotError(
+                f"robot {self.name}: scene {path.name} has {', '.join(unsupported)}; a scene "
+                "fragment holds bodies, geoms, joints, sites, cameras, lights and assets only"
+            )
+        # Attached under a temporary prefix (an empty one makes MuJoCo warn and write a log
+        # file), then the prefix is taken off again so objects keep the names written.
+        spec.attach(scene, prefix=_SCENE_PREFIX, frame=spec.worldbody.add_frame())
+        for kind in ("bodies", "geoms", "joints", "sites", "cameras", "lights", "materials",
+                     "textures", "meshes", "hfields"):  # fmt: skip
+            for el in getattr(spec, kind):
+                el.name = _unprefix(el.name)
+        for geom in spec.geoms:
+            geom.material = _unprefix(geom.material)
+            geom.meshname = _unprefix(geom.meshname)
+            geom.hfieldname = _unprefix(geom.hfieldname)
+        for site in spec.sites:
+            site.material = _unprefix(site.material)
+        for mat in spec.materials:
+            mat.textures = [_unprefix(t) for t in mat.textures]
 
     def build_mjmodel(self) -> mujoco.MjModel:
         """The compiled MuJoCo model (built once per Robot; thread-safe)."""
@@ -774,40 +803,18 @@ class Robot:
             if self._mjmodel is None:
                 t0 = time.perf_counter()
                 try:
-                    with _quiet_empty_prefix_warning():
-                        self._mjmodel = self.build_mjspec().compile()
+                    self._mjmodel = self.build_mjspec().compile()
                 except Exception as exc:
                     raise RobotError(f"robot {self.name}: MuJoCo compile failed: {exc}") from exc
                 self.mj_compile_s = time.perf_counter() - t0
             return self._mjmodel
 
 
-@contextlib.contextmanager
-def _quiet_empty_prefix_warning() -> Iterator[None]:
-    """Silence MuJoCo's note that a spec attached with an empty prefix may not save correctly.
+_SCENE_PREFIX = "mirrorlimb_scene__"
 
-    The scene is attached without a prefix so its objects keep their own names; the combined
-    model is never saved as one file.
-    """
-    import mujoco
 
-    prev = mujoco.get_mju_user_warning()
-
-    def handler(msg: str) -> None:
-        if "empty prefix" in msg:
-            return
-        if prev is not None:
-            prev(msg)
-        else:
-            warnings.warn(f"MuJoCo: {msg}", RuntimeWarning, stacklevel=2)
-
-    mujoco.set_mju_user_warning(handler)
-    try:
-        with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message=".*empty prefix.*")
-            yield
-    finally:
-        mujoco.set_mju_user_warning(prev)
+def _unprefix(name: str) -> str:
+    return name[len(_SCENE_PREFIX) :] if name.startswith(_SCENE_PREFIX) else name
 
 
 def _wxyz(R: F64) -> F64:
