@@ -103,6 +103,9 @@ class ControlConfig:
     """The fixed-rate control tick."""
 
     rate_hz: float = _f(100.0, lo=10.0, hi=1000.0, doc="control tick rate")
+    max_joint_speed_rad_s: float = _f(
+        3.0, lo=0.1, hi=50.0, doc="every joint command is rate-limited to this (and the URDF's)"
+    )
     stale_timeout_ms: float = _f(
         150.0, lo=10.0, hi=5000.0, doc="an input stream older than this holds the robot"
     )

@@ -318,11 +318,13 @@ class Recorder:
         """The current (or last) episode file."""
         return self._last_path
 
-    def start(self, t_ns: int | None = None) -> Path:
+    def start(self, t_ns: int | None = None, metadata: Mapping[str, Any] | None = None) -> Path:
         """Open a new episode file and start the writer thread; returns its path.
 
         ``t_ns`` is the wall-clock start time (Unix ns) used in the file name and metadata
-        (default: now). An episode already open is stopped first. Raises RecordingError if the
+        (default: now). ``metadata`` adds this episode's entries to the ``mirrorlimb``
+        metadata record (non-string values are stored as JSON text, e.g. the pipeline's
+        initial state that replay restores). An episode already open is stopped first. Raises RecordingError if the
         directory or file cannot be created (the error is also in ``stats()``).
         """
         with self._lifecycle:
@@ -334,7 +336,7 @@ class Recorder:
             directory = Path(self.cfg.dir)
             try:
                 directory.mkdir(parents=True, exist_ok=True)
-                episode = self._open_episode(directory, wall_ns)
+                episode = self._open_episode(directory, wall_ns, metadata or {})
             except (OSError, McapError, RecordingError) as exc:
                 self._fail_text(f"cannot start an episode in {directory}: {exc}")
                 raise RecordingError(self._error or str(exc)) from exc
@@ -354,7 +356,7 @@ class Recorder:
             log.info("recording %s", episode.path)
             return episode.path
 
-    def _open_episode(self, directory: Path, wall_ns: int) -> _Episode:
+    def _open_episode(self, directory: Path, wall_ns: int, metadata: Mapping[str, Any]) -> _Episode:
         index = next_index(directory, self.robot)
         for _ in range(1000):
             path = directory / episode_name(self.robot, wall_ns, index)
@@ -383,6 +385,10 @@ class Recorder:
                 "episode_index": str(index),
                 "log_time_clock": "daemon monotonic or sim clock, ns",
                 **self.extra_metadata,
+                **{
+                    k: v if isinstance(v, str) else json.dumps(v, default=_json_default)
+                    for k, v in metadata.items()
+                },
             }
             writer.add_metadata(METADATA_NAME, meta)
             episode = _Episode(path, stream, writer)

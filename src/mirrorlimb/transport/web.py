@@ -35,6 +35,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import hmac
+import inspect
 import ipaddress
 import json
 import logging
@@ -84,7 +85,7 @@ RATE_BURST_S = 0.25
 ENGINEIO_OVERHEAD_BYTES = 1024
 
 StatusFn = Callable[[], Mapping[str, Any]]
-RecordFn = Callable[[str], Mapping[str, Any]]
+RecordFn = Callable[[str], Mapping[str, Any] | Awaitable[Mapping[str, Any]]]
 EngageFn = Callable[[str, bool], Mapping[str, Any]]
 
 
@@ -353,9 +354,16 @@ class WebServer:
             return {}
         return schema.parse_json(text, self.cfg.max_message_bytes)
 
-    def _call(self, fn: Callable[[], Mapping[str, Any]]) -> web.Response:
+    async def _call(
+        self, fn: Callable[[], Mapping[str, Any] | Awaitable[Mapping[str, Any]]]
+    ) -> web.Response:
+        """Run an API callback; one returning an awaitable (slow work, e.g. finishing an
+        episode file in a thread) is awaited."""
         try:
-            result = dict(fn())
+            out = fn()
+            if inspect.isawaitable(out):
+                out = await out
+            result = dict(out)
         except MirrorlimbError as exc:
             return web.json_response({"ok": False, "error": str(exc)}, status=409)
         except Exception:
@@ -374,7 +382,7 @@ class WebServer:
         callback = self._on_record
         if callback is None:
             return web.json_response({"error": "recording not available"}, status=503)
-        return self._call(lambda: callback(action))
+        return await self._call(lambda: callback(action))
 
     async def _api_engage(self, request: web.Request) -> web.StreamResponse:
         try:
@@ -390,7 +398,7 @@ class WebServer:
         callback = self._on_engage
         if callback is None:
             return web.json_response({"error": "engage not available"}, status=503)
-        return self._call(lambda: callback(str(arm), bool(engaged)))
+        return await self._call(lambda: callback(str(arm), bool(engaged)))
 
     async def _api_latest_handle(self, request: web.Request) -> web.StreamResponse:
         doc = self.latest_handle_document()

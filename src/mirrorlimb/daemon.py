@@ -1,0 +1,460 @@
+"""The daemon: one asyncio process with the web server, the UDP receiver, the control loop and
+the recorder.
+
+Threads and what runs where:
+
+- the **event loop** (main thread): HTTPS + Socket.IO (``transport.web``), UDP
+  (``transport.udp``), the HTTP API callbacks, signal handling. Input is decoded, validated and
+  converted here and put into the :class:`~mirrorlimb.transport.streams.InputHub`.
+- the **control thread** (:class:`ControlLoop`): the fixed-rate tick of
+  :class:`~mirrorlimb.pipeline.Pipeline` (teleop, gate, IK, retarget, physics). It runs off the
+  event loop because one tick (IK + retarget + 5 physics steps) takes about 1-3 ms, too long to
+  block input handling at 100 Hz; numpy, Pinocchio and MuJoCo spend most of it without the GIL.
+- the **recorder's writer thread**: MCAP serialisation, compression and disk I/O.
+- the **camera thread** (when cameras are on): offscreen rendering and JPEG encoding.
+
+Shutdown (SIGINT/SIGTERM): stop accepting input (web, UDP), stop the control loop, finish the
+open episode, exit 0. Every close is idempotent.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import os
+import secrets
+import signal
+import sys
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, TextIO
+
+import numpy as np
+
+from mirrorlimb import __version__, config
+from mirrorlimb.config import Config
+from mirrorlimb.errors import MirrorlimbError
+from mirrorlimb.pipeline import STAGES, Pipeline, TickInfo
+from mirrorlimb.record import Recorder
+from mirrorlimb.robots import Robot, load_robot
+from mirrorlimb.teleop import Event
+from mirrorlimb.transport import tls
+from mirrorlimb.transport.streams import InputHub
+from mirrorlimb.transport.udp import UdpHandReceiver
+from mirrorlimb.transport.web import WebServer
+
+log = logging.getLogger(__name__)
+
+NS = 1_000_000_000
+
+
+def _pct(values: np.ndarray, q: float) -> float:
+    return float(np.percentile(values, q)) if values.size else 0.0
+
+
+class ControlLoop:
+    """Runs ``pipeline.tick`` at a fixed rate on its own thread.
+
+    Ticks are scheduled on an absolute grid (``start + k * period``); a tick that starts late
+    still uses its own time, and when the loop falls more than one period behind it skips to the
+    next grid point and counts the skipped ticks (``overruns``), so physics never runs faster
+    than real time to catch up. Durations (whole tick and per stage) are kept for the last
+    ``window`` ticks for status and benchmarks.
+    """
+
+    def __init__(
+        self,
+        pipeline: Pipeline,
+        *,
+        clock_ns: Callable[[], int] = time.monotonic_ns,
+        window: int = 1000,
+        after_tick: Callable[[TickInfo], None] | None = None,
+    ) -> None:
+        self.pipeline = pipeline
+        self._clock_ns = clock_ns
+        self.period_ns = pipeline.period_ns
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.durations_ns: deque[int] = deque(maxlen=window)
+        self.stage_ns: dict[str, deque[int]] = {s: deque(maxlen=window) for s in STAGES}
+        self.lateness_ns: deque[int] = deque(maxlen=window)
+        self.overruns = 0
+        self.ticks = 0
+        self.errors = 0
+        self.start_ns = 0
+        self.last_tick_ns = 0
+        self._after_tick = after_tick
+        self.lock = threading.Lock()  # held during a tick; status readers may take it briefly
+
+    def start(self) -> None:
+        if self._thread is not None:
+            return
+        self._thread = threading.Thread(target=self._run, name="control", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        """Stop after the current tick (idempotent)."""
+        self._stop.set()
+        t = self._thread
+        if t is not None and t.is_alive() and t is not threading.current_thread():
+            t.join(timeout_s)
+
+    @property
+    def running(self) -> bool:
+        t = self._thread
+        return t is not None and t.is_alive()
+
+    def _run(self) -> None:
+        clock = self._clock_ns
+        period = self.period_ns
+        self.start_ns = next_ns = clock()
+        while not self._stop.is_set():
+            now = clock()
+            if now < next_ns:
+                self._stop.wait((next_ns - now) / NS)
+                continue
+            behind = now - next_ns
+            if behind > period:
+                skipped = behind // period
+                self.overruns += int(skipped)
+                next_ns += skipped * period
+            t_tick = next_ns
+            self.lateness_ns.append(now - t_tick)
+            t0 = time.perf_counter_ns()
+            try:
+                with self.lock:
+                    info = self.pipeline.tick(t_tick)
+            except Exception:  # a bug must not kill the loop silently; hold and report
+                self.errors += 1
+                log.exception("control tick failed (tick %d)", self.ticks)
+                next_ns += period
+                continue
+            self.durations_ns.append(time.perf_counter_ns() - t0)
+            for s in STAGES:
+                self.stage_ns[s].append(info.stage_ns[s])
+            self.ticks += 1
+            self.last_tick_ns = t_tick
+            if self._after_tick is not None:
+                try:
+                    self._after_tick(info)
+                except Exception:
+                    log.exception("after-tick hook failed")
+            next_ns += period
+
+    def snapshot(self, now_ns: int) -> dict[str, Any]:
+        d = np.array(self.durations_ns, dtype=np.float64) / 1e6
+        elapsed = (now_ns - self.start_ns) / NS if self.start_ns else 0.0
+        return {
+            "rate_hz": round(self.ticks / elapsed, 2) if elapsed > 0 else 0.0,
+            "target_rate_hz": 1e9 / self.period_ns,
+            "ticks": self.ticks,
+            "overruns": self.overruns,
+            "errors": self.errors,
+            "tick_ms_p50": round(_pct(d, 50), 3),
+            "tick_ms_p99": round(_pct(d, 99), 3),
+            "tick_ms_max": round(float(d.max()), 3) if d.size else 0.0,
+            "stage_ms_p99": {
+                s: round(_pct(np.array(v, dtype=np.float64) / 1e6, 99), 3)
+                for s, v in self.stage_ns.items()
+            },
+        }
+
+
+class Daemon:
+    """Everything ``mirrorlimb serve`` runs. ``run()`` until a signal or ``request_stop()``.
+
+    ``record_on_start`` opens an episode as soon as the control loop runs (what ``demo`` and
+    ``serve --record`` use: such an episode replays exactly, see docs/recording.md).
+    """
+
+    def __init__(
+        self,
+        cfg: Config,
+        *,
+        viewer: bool = False,
+        record_on_start: bool = False,
+        out: TextIO | None = None,
+        robot: Robot | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.viewer = viewer
+        self.record_on_start = record_on_start
+        self.out = out if out is not None else sys.stdout
+        self.token = cfg.server.token or secrets.token_urlsafe(18)
+        self.robot = robot if robot is not None else load_robot(cfg.robot, cfg.sim)
+        self.hub = InputHub()
+        self.pipeline = Pipeline(cfg, self.robot, self.hub, on_event=self._on_event_threadsafe)
+        self.recorder = Recorder(
+            cfg.record,
+            robot=self.robot.name,
+            config_text=config.to_toml(cfg),
+            version=__version__,
+            extra_metadata={"joint_names": ",".join(self.robot.joint_names)},
+        )
+        self.hub.raw_sink = self.recorder.raw_sink
+        self.pipeline.recorder = self.recorder
+        self.control = ControlLoop(self.pipeline, after_tick=self._after_tick)
+        self.web: WebServer | None = None
+        self.udp: UdpHandReceiver | None = None
+        self.cert: tls.CertInfo | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._stop: asyncio.Event | None = None
+        self._robot_state: dict[str, Any] = {}
+        self._viewer_handle: Any = None
+        self.url = ""
+        self.last_episode: Path | None = None
+        self.episodes: list[Path] = []
+
+    # -- lifecycle ----------------------------------------------------------------------------
+
+    async def start(self) -> None:
+        """Bind the servers, start the control loop and print the banner."""
+        self._loop = asyncio.get_running_loop()
+        self._stop = asyncio.Event()
+        cfg = self.cfg
+        self.cert = await asyncio.to_thread(
+            tls.resolve_certificate, cfg.server.cert_file, cfg.server.key_file
+        )
+        self.web = WebServer(
+            cfg.server,
+            self.hub,
+            token=self.token,
+            cert_file=self.cert.path,
+            key_file=self.cert.key_path,
+            status=self.status,
+            on_record=self._api_record,
+            on_engage=self._api_engage,
+        )
+        await self.web.start()
+        self.udp = UdpHandReceiver(cfg.udp, self.hub, token=self.token)
+        try:
+            await self.udp.start()
+        except OSError as exc:
+            await self.web.close()
+            raise MirrorlimbError(
+                f"cannot listen on UDP {cfg.udp.host}:{cfg.udp.port}: {exc} "
+                "(another mirrorlimb running? choose another --udp-port)"
+            ) from None
+        self._open_viewer()
+        self.control.start()
+        if self.record_on_start:
+            await asyncio.to_thread(self._record_action, "start")
+        self._banner()
+
+    def _banner(self) -> None:
+        assert self.web is not None and self.udp is not None and self.cert is not None
+        host = self._headset_host()
+        self.url = self.web.url(host)
+        lines = [
+            f"mirrorlimb {__version__}: robot {self.robot.name} ({self.robot.description})",
+            f"open on the headset: {self.url}",
+            f"certificate SHA-256 {self.cert.fingerprint_sha256} ({self.cert.path})",
+            f"UDP hand stream on port {self.udp.port}"
+            + (" (legacy RealMirror packets accepted)" if self.cfg.udp.legacy else ""),
+            f"episodes go to {Path(self.cfg.record.dir).resolve()}",
+        ]
+        print("\n".join(lines), file=self.out, flush=True)
+
+    def _headset_host(self) -> str:
+        host = self.cfg.server.host
+        if host not in ("0.0.0.0", "::", ""):
+            return host
+        addrs = [a for a in tls.local_addresses() if ":" not in a]
+        return addrs[0] if addrs else "127.0.0.1"
+
+    async def run(self) -> int:
+        """Start, serve until a signal or :meth:`request_stop`, shut down; returns 0."""
+        await self.start()
+        assert self._stop is not None
+        loop = asyncio.get_running_loop()
+        installed = []
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+                loop.add_signal_handler(sig, self._stop.set)
+                installed.append(sig)
+        try:
+            await self._stop.wait()
+        finally:
+            for sig in installed:
+                loop.remove_signal_handler(sig)
+            await self.shutdown()
+        return 0
+
+    def request_stop(self) -> None:
+        """Ask :meth:`run` to shut down (thread-safe)."""
+        loop, stop = self._loop, self._stop
+        if loop is not None and stop is not None:
+            loop.call_soon_threadsafe(stop.set)
+
+    async def shutdown(self) -> None:
+        """Stop input, stop the loop, finish the episode (idempotent)."""
+        if self.web is not None:
+            await self.web.close()
+        if self.udp is not None:
+            await self.udp.close()
+        await asyncio.to_thread(self.control.stop)
+        saved = await asyncio.to_thread(self.recorder.stop)
+        if saved is not None:
+            self._episode_done(saved)
+        self.recorder.close()
+        self._close_viewer()
+        self.pipeline.sim.close()
+
+    # -- events and API -------------------------------------------------------------------------
+
+    def _on_event_threadsafe(self, event: Event) -> None:
+        """Operator events come from the control thread; file work happens off it."""
+        loop = self._loop
+        if loop is None:
+            return
+        action = {
+            Event.RECORD_START: "start",
+            Event.RECORD_STOP: "stop",
+            Event.RECORD_DISCARD: "discard",
+        }[event]
+        loop.call_soon_threadsafe(lambda: loop.run_in_executor(None, self._record_action, action))
+
+    def _record_action(self, action: str) -> dict[str, Any]:
+        rec = self.recorder
+        if action == "start":
+            if rec.recording:
+                return {"ok": False, "error": "already recording", "file": str(rec.path)}
+            with self.control.lock:
+                state = self.pipeline.initial_state()
+            path = rec.start(metadata={"initial_state": state})
+            log.info("recording %s", path)
+            return {"ok": True, "recording": True, "file": str(path)}
+        if action == "stop":
+            saved = rec.stop()
+            if saved is None:
+                return {"ok": False, "error": "not recording"}
+            self._episode_done(saved)
+            return {"ok": True, "recording": False, "file": str(saved)}
+        if action == "discard":
+            if not rec.recording:
+                return {"ok": False, "error": "not recording"}
+            rec.discard()
+            return {"ok": True, "recording": False, "discarded": True}
+        raise ValueError(f"unknown record action {action!r}: start, stop or discard")
+
+    def _episode_done(self, path: Path) -> None:
+        self.last_episode = path
+        self.episodes.append(path)
+        log.info("episode saved: %s", path)
+
+    async def _api_record(self, action: str) -> dict[str, Any]:
+        return await asyncio.to_thread(self._record_action, action)
+
+    def _api_engage(self, arm: str, engaged: bool) -> dict[str, Any]:
+        if arm not in self.pipeline.arms:
+            raise ValueError(f"arm {arm!r}: this robot's arms are {sorted(self.pipeline.arms)}")
+        self.pipeline.request_engage(arm, engaged)
+        return {"ok": True, "arm": arm, "engaged_requested": engaged}
+
+    # -- status -------------------------------------------------------------------------------
+
+    def _after_tick(self, info: TickInfo) -> None:
+        # refresh the published robot state at 10 Hz, on the control thread (no data race)
+        if info.index % max(1, round(self.pipeline.rate_hz / 10)) == 0:
+            self._robot_state = self._build_robot_state()
+        if self._viewer_handle is not None and info.index % 2 == 0:
+            self._sync_viewer()
+
+    def _build_robot_state(self) -> dict[str, Any]:
+        p = self.pipeline
+        sim = p.sim
+        wrists = {}
+        for side in p.arms:
+            pos, quat = sim.ee_pose(side)
+            wrists[side] = {
+                "position": pos.round(5).tolist(),
+                "orientation": quat.round(5).tolist(),
+            }
+        q = sim.q_rad()
+        names = self.robot.joint_names
+        return {
+            "wrists": wrists,
+            "hands": {side: {"closure": round(p.hand_closure(side), 3)} for side in p.hands},
+            "joints": {n: round(float(v), 5) for n, v in zip(names, q, strict=True)},
+            "engaged": p.engaged(),
+            "sim_time_s": round(sim.time_s, 3),
+        }
+
+    def status(self) -> dict[str, Any]:
+        now = time.monotonic_ns()
+        p = self.pipeline
+        gate = {side: dict(a.gate.counts) for side, a in p.arms.items()}
+        gate.update({side + "_hand": dict(h.gate.counts) for side, h in p.hands.items()})
+        control = self.control.snapshot(now)
+        wall = (now - self.control.start_ns) / NS if self.control.start_ns else 0.0
+        control["real_time_factor"] = round(p.sim.time_s / wall, 3) if wall > 0 else 0.0
+        return {
+            "robot": self.robot.name,
+            "version": __version__,
+            "streams": self.hub.snapshot(now),
+            "udp": self.udp.snapshot() if self.udp is not None else {},
+            "gate": gate,
+            "control": control,
+            "recording": self.recorder.stats(),
+            "robot_state": self._robot_state,
+        }
+
+    # -- viewer ---------------------------------------------------------------------------------
+
+    def _open_viewer(self) -> None:
+        if not self.viewer:
+            return
+        if not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
+            print(
+                "--viewer: no display here (DISPLAY is not set); running headless",
+                file=self.out,
+                flush=True,
+            )
+            return
+        try:
+            import mujoco.viewer
+
+            self._viewer_handle = mujoco.viewer.launch_passive(
+                self.pipeline.sim.model, self.pipeline.sim.data
+            )
+        except Exception as exc:
+            print(
+                f"--viewer: cannot open MuJoCo's viewer ({exc}); running headless",
+                file=self.out,
+                flush=True,
+            )
+            self._viewer_handle = None
+
+    def _sync_viewer(self) -> None:
+        v = self._viewer_handle
+        if v is None or not v.is_running():
+            return
+        import mujoco
+
+        with v.lock():
+            scn = v.user_scn
+            scn.ngeom = 0
+            for arm in self.pipeline.arms.values():
+                it = arm.teleop.intent
+                if not it.has_target or scn.ngeom >= scn.maxgeom:
+                    continue
+                mujoco.mjv_initGeom(
+                    scn.geoms[scn.ngeom],
+                    mujoco.mjtGeom.mjGEOM_SPHERE,
+                    np.array([0.02, 0.0, 0.0]),
+                    it.target_pos_m,
+                    np.eye(3).ravel(),
+                    np.array([0.1, 0.9, 0.1, 0.6] if it.engaged else [0.9, 0.6, 0.1, 0.6]),
+                )
+                scn.ngeom += 1
+        v.sync()
+
+    def _close_viewer(self) -> None:
+        v, self._viewer_handle = self._viewer_handle, None
+        if v is not None:
+            with contextlib.suppress(Exception):
+                v.close()
