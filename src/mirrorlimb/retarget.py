@@ -74,6 +74,7 @@ _LAMBDA_MIN = 1e-12
 # Frames without restarts after a round of seeds gained nothing; doubles per fruitless round.
 _RESTART_PAUSE = 8
 _RESTART_PAUSE_MAX = 512
+_EXTRAPOLATE_MAX_RAD = 0.3  # larger frame-to-frame changes are not extrapolated
 _COST_REL_TOL = 1e-4  # relative cost decrease below which the optimiser stops
 _COST_DONE = 0.5 * 5e-5**2  # cost of a 50 um tip error: nothing left to gain
 _LAMBDA_MAX = 1e3
@@ -276,10 +277,15 @@ class DexRetargeter:
         self._restart_wait = 0
         self._restart_failures = 0
         self._restart_pause = _RESTART_PAUSE
+        self._restart_floor_m = 0.0
         self.restart_count = 0
         """Solves re-run from another seed because the first stayed far from the targets."""
         self._q = self._seeds[0].copy()
         self._q_try = self._q.copy()
+        self._q_start = self._q.copy()
+        self._q_prev = self._q.copy()
+        self._q_delta = self._q.copy()
+        self._have_prev = False
         self._targets = np.zeros((3, 3))  # model frame
         self._err3 = [np.zeros((3, 3)), np.zeros((3, 3))]
         self._err = [e.reshape(9) for e in self._err3]  # views
@@ -378,9 +384,11 @@ class DexRetargeter:
     def reset(self) -> None:
         """Forget the warm start: the next step starts from the cold seed (half closed)."""
         self._q[:] = self._seeds[0]
+        self._have_prev = False
         self._seed_next = 1 % len(self._seeds)
         self._restart_wait = self._restart_failures = 0
         self._restart_pause = _RESTART_PAUSE
+        self._restart_floor_m = 0.0
         self._last = RetargetResult(self.open_q_rad.copy(), 0.0, 0, 0.0)
 
     def calibrate(self, open_hand_positions_m: F64) -> float:
@@ -456,22 +464,36 @@ class DexRetargeter:
         self._targets += self._p_model_wrist
 
         q = self._q
+        warm = False
         if q_warm_rad is not None:
             qw = np.asarray(q_warm_rad, dtype=np.float64)
             if qw.shape == (self._perm.size,) and np.isfinite(qw).all():
                 q[self._perm] = qw
+                warm = True
+        np.copyto(self._q_start, q)
+        if not warm and self._have_prev:
+            # Continue the last motion: start from a linear extrapolation of the last two
+            # results, unless they are far apart (a restart, a jump).
+            delta = self._q_delta
+            np.subtract(q, self._q_prev, out=delta)
+            if max(delta.max(), -delta.min()) < _EXTRAPOLATE_MAX_RAD:
+                q += delta
         self._set_weights(beta)
         cost, slot, iters = self._solve()
+        np.copyto(self._q_prev, self._q_start)
+        self._have_prev = not warm
 
         # Recovery from local minima (a thumb rotated the wrong way): one more solve from the
         # next seed, kept only if it at least halves the cost (no flicker between near-equal
         # poses). After a whole round of seeds without a gain (targets out of reach), restarts
-        # pause, for twice as long after each such round.
+        # pause, for twice as long after each such round, and then need an error 1.5 times
+        # the one that round ended with.
         # The pinch prior moves tips off their targets on purpose: no restarts while it acts.
         err = self._frame_err(slot)
         if cfg.restart_tol_m <= 0.0 or err <= cfg.restart_tol_m:
             self._restart_pause = _RESTART_PAUSE
-        elif beta > 0.0:
+            self._restart_floor_m = 0.0
+        elif beta > 0.0 or err <= cfg.restart_tol_m + 1.5 * self._restart_floor_m:
             pass
         elif self._restart_wait > 0:
             self._restart_wait -= 1
@@ -484,12 +506,15 @@ class DexRetargeter:
             self.restart_count += 1
             if cost2 < 0.5 * cost:
                 slot = slot2
+                self._have_prev = False  # the restart's jump is no motion to continue
                 err = self._frame_err(slot)
                 self._restart_failures = 0
             else:
                 self._q[:] = best_q
                 self._restart_failures += 1
                 if self._restart_failures >= len(self._seeds) - 1:
+                    # Out of reach from every seed: only a clearly worse error retries.
+                    self._restart_floor_m = err
                     self._restart_failures = 0
                     self._restart_wait = self._restart_pause
                     self._restart_pause = min(2 * self._restart_pause, _RESTART_PAUSE_MAX)
