@@ -360,3 +360,23 @@ def test_step_does_not_grow_memory(g1: Robot) -> None:
     tracemalloc.stop()
     growth = sum(s.size_diff for s in after.compare_to(before, "lineno"))
     assert growth < 64 * 1024, growth
+
+
+def test_restarts_back_off_when_targets_are_out_of_reach(g1: Robot) -> None:
+    """A human-proportioned hand is never matched exactly: restarts must not run every frame."""
+    rt = dex(g1, "right", RetargetConfig())
+    script = synthetic_hand.cycling_script(period_s=1.0, sides=("right",))
+    for k in range(900):
+        shape, wrist_pos, wrist_quat = script(k / 90.0)["right"]
+        res = rt.step(*synthetic_hand.hand_joints("right", shape, wrist_pos, wrist_quat))
+        assert res.tip_err_m > rt.cfg.restart_tol_m or res.pinch > 0.0
+    assert 0 < rt.restart_count < 60, rt.restart_count
+
+
+def test_explicit_warm_start_is_used(g1: Robot) -> None:
+    rt = dex(g1, "left")
+    q = 0.5 * (rt.lower_rad + rt.upper_rad) + 0.1 * (rt.upper_rad - rt.lower_rad)
+    frame = synthesize_human_hand(rt, q, rt.scale, np.zeros(3), np.eye(4)[3])
+    res = rt.step(*frame, q_warm_rad=q)
+    assert res.iterations == 0
+    np.testing.assert_allclose(res.q_rad, q, atol=1e-12)
