@@ -175,7 +175,8 @@ class _Arm:
         self.A = np.zeros((6, n))  # weighted error Jacobian
         self.Am = np.zeros((6, n))  # A with fixed (active) columns zeroed
         self.e = np.zeros(6)  # weighted error
-        self.H = np.zeros((6, 6))
+        self.H = np.zeros((6, 6), order="F")  # LAPACK factorises it in place
+        self.H_diag = self.H.reshape(-1, order="F")[::7]  # view of the diagonal
         self.rhs = np.zeros((6, 2), order="F")
         self.free = np.ones(n)
         self.fixed_dq = np.zeros(n)
@@ -343,21 +344,20 @@ class ArmIK:
         """
         cfg = self.cfg
         lam = cfg.damping + cost
-        z = a.z
         if posture and cfg.posture_weight > 0.0:
             np.subtract(a.rest, q_arm, out=a.z0)
             a.z0 *= cfg.posture_weight
         else:
             a.z0.fill(0.0)
-        z[:] = a.z0
-        Am = a.A  # first pass: every joint free
+        z = a.z0  # first pass: every joint free
+        Am = a.A
         dq = a.dq
         qn = a.qn
         rhs = a.rhs
         max2 = cfg.max_step_rad * cfg.max_step_rad
         for k in range(a.n + 1):
             np.matmul(Am, Am.T, out=a.H)
-            a.H.flat[::7] += lam
+            a.H_diag += lam
             # rhs0: wanted change of e (-e) minus what the joints fixed at a bound already do.
             if k == 0:
                 np.negative(a.e, out=rhs[:, 0])
@@ -380,11 +380,15 @@ class ArmIK:
             np.less(qn, a.lo, out=a.under)
             np.logical_or(a.over, a.under, out=a.hit)
             if not a.hit.any():
+                if k == 0:
+                    q_arm[:] = qn  # inside the limits already
+                    return
                 break
             if k == 0:
                 a.free.fill(1.0)
                 a.fixed_dq.fill(0.0)
                 Am = a.Am
+                z = a.z
             a.free[a.hit] = 0.0
             np.subtract(a.hi, q_arm, out=a.tmpn)
             np.copyto(a.fixed_dq, a.tmpn, where=a.over)
