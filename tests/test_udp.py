@@ -196,8 +196,9 @@ async def test_garbage_never_raises_and_is_counted(rig: Rig) -> None:
         "bad_version": 1,
         "bad_tag": 1,
     }
-    # Every datagram reached the raw sink, bad ones included, before decoding.
-    assert [payload for _, _, payload in rig.raw] == junk
+    # Every datagram reached the raw sink, bad ones included, except the one that failed its
+    # tag: a forged packet is not the operator's input, and replay has no key to reject it.
+    assert [payload for _, _, payload in rig.raw] == junk[:-1]
     assert {src for src, _, _ in rig.raw} == {"udp"}
     await rig.send(ml_packet(1, seq=0))
     assert rig.hand("right") is not None

@@ -180,11 +180,14 @@ def _joints(data: bytes, offset: int, valid_mask: int) -> tuple[F32, NDArray[np.
     )
 
 
-def decode_packet(data: bytes, key: bytes | None, legacy_ok: bool) -> DecodedHandPacket:
+def decode_packet(
+    data: bytes, key: bytes | None, legacy_ok: bool, *, verify_tag: bool = True
+) -> DecodedHandPacket:
     """Decode, validate and convert one datagram (either format, told apart by length).
 
     ``key`` is the 32-byte packet key (:func:`derive_key`); ``None`` refuses MirrorLimb packets
-    as ``bad_tag``. ``legacy_ok`` accepts RealMirror's unauthenticated packet. Raises
+    as ``bad_tag``. ``verify_tag=False`` is for replaying a recording only: recordings hold
+    MirrorLimb packets that passed their tag check live, and no key. ``legacy_ok`` accepts RealMirror's unauthenticated packet. Raises
     ``ProtocolError`` with reason ``bad_length``, ``bad_magic``, ``bad_version``, ``bad_hand``,
     ``bad_mask``, ``bad_tag``, ``legacy_disabled``, ``nan``, ``out_of_range`` or ``quat_norm``.
     Every float must be finite (invalid joints included); |p| <= MAX_COORD_M for every joint;
@@ -198,9 +201,10 @@ def decode_packet(data: bytes, key: bytes | None, legacy_ok: bool) -> DecodedHan
         if version != VERSION:
             raise ProtocolError("bad_version", f"version {version}, this receiver reads {VERSION}")
         # Authenticate before looking at anything an attacker could choose freely.
-        tag = hmac.digest(key, data[:BODY_SIZE], "sha256") if key else b""
-        if not hmac.compare_digest(tag[:TAG_SIZE], data[BODY_SIZE:]):
-            raise ProtocolError("bad_tag", "hand packet authentication tag does not match")
+        if verify_tag:
+            tag = hmac.digest(key, data[:BODY_SIZE], "sha256") if key else b""
+            if not hmac.compare_digest(tag[:TAG_SIZE], data[BODY_SIZE:]):
+                raise ProtocolError("bad_tag", "hand packet authentication tag does not match")
         if hand_id > 1:
             raise ProtocolError("bad_hand", f"hand_id {hand_id}, expected 0 (left) or 1 (right)")
         if mask & ~ALL_VALID:

@@ -180,25 +180,31 @@ class UdpHandReceiver:
         if self._allow and host not in self._allow:
             self._drop("not_allowed", recv_ns, f"source {host} is not in udp.allow")
             return False
-        self._hub.raw(RAW_SOURCE, recv_ns, data)
-        return self._handle(data, source, recv_ns)
+        return self._handle(data, source, recv_ns, live=True)
 
     def replay_datagram(self, data: bytes, recv_ns: int) -> bool:
         """Re-inject a recorded payload (``/input/raw``, source ``"udp"``) at its ``recv_ns``.
 
         The recording holds no source address: every payload counts as one source,
         ``REPLAY_SOURCE``; the allow-list (already applied when recording) and the raw sink
-        are skipped. Otherwise exactly the live path, so the same payloads give the same hands.
+        are skipped, and so is the tag check: only packets that passed it live were recorded,
+        and a recording holds no key. Otherwise exactly the live path, so the same payloads
+        give the same hands.
         """
         self.datagrams += 1
-        return self._handle(data, REPLAY_SOURCE, recv_ns)
+        return self._handle(data, REPLAY_SOURCE, recv_ns, live=False)
 
-    def _handle(self, data: bytes, source: str, recv_ns: int) -> bool:
+    def _handle(self, data: bytes, source: str, recv_ns: int, *, live: bool) -> bool:
         try:
-            pkt = decode_packet(data, self._key, self._legacy)
+            pkt = decode_packet(data, self._key, self._legacy, verify_tag=live)
         except ProtocolError as exc:
+            # Everything but forged/foreign packets is recorded: replay rejects it the same way.
+            if live and exc.reason != "bad_tag":
+                self._hub.raw(RAW_SOURCE, recv_ns, data)
             self._drop(exc.reason, recv_ns, f"{source}: {exc}")
             return False
+        if live:
+            self._hub.raw(RAW_SOURCE, recv_ns, data)
         hand_id = pkt.hand_id
         guard = self._guard
         if not guard.claim(source, hand_id, recv_ns):
