@@ -187,7 +187,8 @@ def decode_packet(
 
     ``key`` is the 32-byte packet key (:func:`derive_key`); ``None`` refuses MirrorLimb packets
     as ``bad_tag``. ``verify_tag=False`` is for replaying a recording only: recordings hold
-    MirrorLimb packets that passed their tag check live, and no key. ``legacy_ok`` accepts RealMirror's unauthenticated packet. Raises
+    MirrorLimb packets that passed their tag check live, and no key. ``legacy_ok`` accepts
+    RealMirror's unauthenticated packet. Raises
     ``ProtocolError`` with reason ``bad_length``, ``bad_magic``, ``bad_version``, ``bad_hand``,
     ``bad_mask``, ``bad_tag``, ``legacy_disabled``, ``nan``, ``out_of_range`` or ``quat_norm``.
     Every float must be finite (invalid joints included); |p| <= MAX_COORD_M for every joint;
