@@ -8,8 +8,10 @@ is the forward kinematics of it; at a few ticks both arms relocate to a fresh un
 configuration (a large jump of the target), then walk on from there. Every method starts from the
 home posture and is warm started with its own previous output. Accuracy is measured with
 Pinocchio FK on each output; a frame counts as converged below 1 mm and 1 degree. Times are
-wall clock (perf_counter) around each both-arm call, plus the thread's CPU time for the same call
-(a shared machine inflates wall-clock tails; CPU time shows what the solver itself costs).
+wall clock (perf_counter) around each both-arm call, plus the thread's CPU time for the same call.
+Every method is deterministic, so the whole sequence is run ``--passes`` times (fresh solver each
+time, outputs checked identical) and each tick keeps its fastest pass: a shared machine adds
+spikes to single runs (``*_pass1`` are the first pass alone).
 ``limit_violations`` counts output joint values beyond a limit by more than 1e-9 rad (summed over
 ticks); ``limit_violation_max_rad`` is the largest overshoot (<= 0 when none).
 """
@@ -87,44 +89,59 @@ def make_sequence(
 
 
 def run_method(
-    solve: Callable[[np.ndarray, Mapping[str, ArmTarget]], np.ndarray],
+    make_solve: Callable[[], Callable[[np.ndarray, Mapping[str, ArmTarget]], np.ndarray]],
     model: pin.Model,
     arms: list[ArmSpec],
     q_home: np.ndarray,
     seq: list[dict[str, ArmTarget]],
     reloc: list[int],
+    passes: int,
 ) -> dict[str, Any]:
+    """Run a fresh solver over ``seq`` ``passes`` times; accuracy from pass 1, times per tick
+    as the minimum over the (identical, deterministic) passes."""
     data = model.createData()
     fids = {a.name: model.getFrameId(a.ee_frame) for a in arms}
     lo = np.asarray(model.lowerPositionLimit)
     hi = np.asarray(model.upperPositionLimit)
-    q = q_home.copy()
-    times_us: list[float] = []
-    cpu_us: list[float] = []  # thread CPU time: less sensitive to other load on the machine
+    wall = np.full((passes, len(seq)), np.inf)
+    cpu = np.full((passes, len(seq)), np.inf)  # thread CPU time of the same calls
+    outputs: list[np.ndarray] = []
+    deterministic = True
     pos_err: dict[str, list[float]] = {a.name: [] for a in arms}
     rot_err: dict[str, list[float]] = {a.name: [] for a in arms}
     violations = 0
     worst_violation = 0.0
     nonfinite = 0
-    for targets in seq:
-        c0 = time.thread_time_ns()
-        t0 = time.perf_counter_ns()
-        q_new = solve(q, targets)
-        times_us.append((time.perf_counter_ns() - t0) / 1e3)
-        cpu_us.append((time.thread_time_ns() - c0) / 1e3)
-        if not np.all(np.isfinite(q_new)):
-            nonfinite += 1
-            q_new = q
-        violations += int(np.sum((q_new < lo - LIMIT_EPS_RAD) | (q_new > hi + LIMIT_EPS_RAD)))
-        worst_violation = max(worst_violation, float(np.max(lo - q_new)), float(np.max(q_new - hi)))
-        q = q_new
-        pin.framesForwardKinematics(model, data, q)
-        for a in arms:
-            T = data.oMf[fids[a.name]]
-            tgt = targets[a.name]
-            R_t = pin.Quaternion(np.asarray(tgt.quat_xyzw)).toRotationMatrix()
-            pos_err[a.name].append(float(np.linalg.norm(T.translation - tgt.pos_m)))
-            rot_err[a.name].append(float(np.linalg.norm(pin.log3(T.rotation @ R_t.T))))
+    for p in range(passes):
+        solve = make_solve()
+        q = q_home.copy()
+        for t, targets in enumerate(seq):
+            c0 = time.thread_time_ns()
+            t0 = time.perf_counter_ns()
+            q_new = solve(q, targets)
+            wall[p, t] = (time.perf_counter_ns() - t0) / 1e3
+            cpu[p, t] = (time.thread_time_ns() - c0) / 1e3
+            if p > 0:
+                deterministic &= bool(np.array_equal(q_new, outputs[t]))
+                q = q_new
+                continue
+            outputs.append(q_new.copy())
+            if not np.all(np.isfinite(q_new)):
+                nonfinite += 1
+                q_new = q
+            over = np.maximum(lo - q_new, q_new - hi)
+            violations += int(np.sum(over > LIMIT_EPS_RAD))
+            worst_violation = max(worst_violation, float(over.max()))
+            q = q_new
+            pin.framesForwardKinematics(model, data, q)
+            for a in arms:
+                T = data.oMf[fids[a.name]]
+                tgt = targets[a.name]
+                R_t = pin.Quaternion(np.asarray(tgt.quat_xyzw)).toRotationMatrix()
+                pos_err[a.name].append(float(np.linalg.norm(T.translation - tgt.pos_m)))
+                rot_err[a.name].append(float(np.linalg.norm(pin.log3(T.rotation @ R_t.T))))
+    times_us = wall.min(axis=0)
+    cpu_us = cpu.min(axis=0)
     pe = np.array([pos_err[a.name] for a in arms])  # arms x ticks
     re = np.array([rot_err[a.name] for a in arms])
     ok = (pe <= CONV_POS_M) & (re <= CONV_ROT_RAD)
@@ -138,18 +155,24 @@ def run_method(
             hit = np.flatnonzero(ok[ai, t_r:end])
             if hit.size:
                 ticks_to.append(int(hit[0]))
-    t_arr = np.array(times_us)
+    t_arr = times_us
     tracking = np.ones(len(seq), dtype=bool)
     tracking[reloc] = False
+
+    def pct(x: np.ndarray, q: float) -> float:
+        return round(float(np.percentile(x, q)), 1)
+
     return {
-        "solve_us_p50": round(float(np.percentile(t_arr, 50)), 1),
-        "solve_us_p99": round(float(np.percentile(t_arr, 99)), 1),
-        "solve_us_p99_without_relocation_ticks": round(
-            float(np.percentile(t_arr[tracking], 99)), 1
-        ),
+        "solve_us_p50": pct(t_arr, 50),
+        "solve_us_p99": pct(t_arr, 99),
+        "solve_us_p99_without_relocation_ticks": pct(t_arr[tracking], 99),
         "solve_us_max": round(float(t_arr.max()), 1),
-        "solve_cpu_us_p50": round(float(np.percentile(cpu_us, 50)), 1),
-        "solve_cpu_us_p99": round(float(np.percentile(cpu_us, 99)), 1),
+        "solve_cpu_us_p50": pct(cpu_us, 50),
+        "solve_cpu_us_p99": pct(cpu_us, 99),
+        "solve_us_p50_pass1": pct(wall[0], 50),
+        "solve_us_p99_pass1": pct(wall[0], 99),
+        "timing_passes": passes,
+        "deterministic": deterministic,
         "converged_frac": round(float(ok.mean()), 4),
         "pos_err_mm_p50": round(float(np.percentile(pe, 50)) * 1e3, 4),
         "pos_err_mm_p99": round(float(np.percentile(pe, 99)) * 1e3, 4),
@@ -192,6 +215,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--robot", default="g1_dex")
     ap.add_argument("--quick", action="store_true", help="short sequences (< 30 s)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--passes", type=int, default=3, help="identical timing passes; per-tick minimum kept"
+    )
     args = ap.parse_args(argv)
     n_ticks, n_reloc = (300, 3) if args.quick else (1000, 10)
 
@@ -208,44 +234,58 @@ def main(argv: list[str] | None = None) -> int:
         "ik_config": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
     }
 
-    ours = ArmIK(model, arms, cfg)
-    stats = {"iterations": [], "restarts": 0}
+    P = args.passes
+    stats: dict[str, list[int]] = {"iterations": [], "restarted": []}
 
-    def solve_ours(q: np.ndarray, targets: Mapping[str, ArmTarget]) -> np.ndarray:
-        r = ours.solve(q, targets)
-        for s in r.arms.values():
-            stats["iterations"].append(s.iterations)
-            stats["restarts"] += int(s.restarted)
-        return r.q_rad
+    def make_ours() -> Callable[[np.ndarray, Mapping[str, ArmTarget]], np.ndarray]:
+        ours = ArmIK(model, arms, cfg)
+        first = not stats["iterations"]
 
-    out["ours"] = run_method(solve_ours, model, arms, q_home, seq, reloc)
+        def solve(q: np.ndarray, targets: Mapping[str, ArmTarget]) -> np.ndarray:
+            r = ours.solve(q, targets)
+            if first:
+                for sol in r.arms.values():
+                    stats["iterations"].append(sol.iterations)
+                    stats["restarted"].append(int(sol.restarted))
+            return r.q_rad
+
+        return solve
+
+    out["ours"] = run_method(make_ours, model, arms, q_home, seq, reloc, P)
     its = np.array(stats["iterations"])
     out["ours"]["iterations_p50"] = float(np.percentile(its, 50))
     out["ours"]["iterations_p99"] = float(np.percentile(its, 99))
-    out["ours"]["restarted_arm_ticks"] = stats["restarts"]
+    out["ours"]["iterations_max"] = int(its.max())
+    out["ours"]["restarted_arm_ticks"] = int(sum(stats["restarted"]))
 
-    plain = ArmIK(model, arms, IkConfig(restarts=0))
-    out["ours_no_restarts"] = run_method(
-        lambda q, t: plain.solve(q, t).q_rad, model, arms, q_home, seq, reloc
-    )
+    def make_plain() -> Callable[[np.ndarray, Mapping[str, ArmTarget]], np.ndarray]:
+        plain = ArmIK(model, arms, IkConfig(restarts=0))
+        return lambda q, t: plain.solve(q, t).q_rad
 
+    out["ours_no_restarts"] = run_method(make_plain, model, arms, q_home, seq, reloc, P)
+
+    # The peers keep no state between calls (warm start = the q passed in): one object each.
     try:
         casadi_ik = CasadiIpoptIK(model, arms, q_home, max_iter=50, tol=1e-6)
         fk_err = check_casadi_fk(casadi_ik, model, arms, q_home)
-        out["casadi_ipopt"] = run_method(casadi_ik.solve, model, arms, q_home, seq, reloc)
+        out["casadi_ipopt"] = run_method(
+            lambda: casadi_ik.solve, model, arms, q_home, seq, reloc, P
+        )
         out["casadi_ipopt"]["fk_check_max_abs"] = fk_err
         out["casadi_ipopt"]["options"] = "MX graph, max_iter 50, tol 1e-6"
         shipped = CasadiIpoptIK(model, arms, q_home, max_iter=30, tol=1e-4, expand=True)
-        out["casadi_ipopt_shipped"] = run_method(shipped.solve, model, arms, q_home, seq, reloc)
+        out["casadi_ipopt_shipped"] = run_method(
+            lambda: shipped.solve, model, arms, q_home, seq, reloc, P
+        )
         out["casadi_ipopt_shipped"]["options"] = "MX graph expanded to SX, max_iter 30, tol 1e-4"
     except ImportError as exc:
         out["casadi_ipopt"] = {"skipped": str(exc)}
     try:
         pink_ik = PinkIK(model, arms, q_home, orientation_cost=cfg.orientation_weight)
-        out["pink"] = run_method(pink_ik.solve, model, arms, q_home, seq, reloc)
+        out["pink"] = run_method(lambda: pink_ik.solve, model, arms, q_home, seq, reloc, P)
         out["pink"]["mode"] = "iterated to 0.1 mm / 1e-3 rad, at most 20 QPs per tick (daqp)"
         pink_1 = PinkIK(model, arms, q_home, orientation_cost=cfg.orientation_weight, max_iter=1)
-        out["pink_one_step"] = run_method(pink_1.solve, model, arms, q_home, seq, reloc)
+        out["pink_one_step"] = run_method(lambda: pink_1.solve, model, arms, q_home, seq, reloc, P)
         out["pink_one_step"]["mode"] = "one QP per tick (daqp)"
     except ImportError as exc:
         out["pink"] = {"skipped": str(exc)}
