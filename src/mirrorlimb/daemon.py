@@ -323,9 +323,12 @@ class Daemon:
         if action == "start":
             if rec.recording:
                 return {"ok": False, "error": "already recording", "file": str(rec.path)}
+            # Between ticks, and no tick until the recorder accepts: the first recorded tick
+            # is the first after this state (replay starts from it exactly). Opening the
+            # file takes a few ms; the control loop waits that long once.
             with self.control.lock:
                 state = self.pipeline.initial_state()
-            path = rec.start(metadata={"initial_state": state})
+                path = rec.start(metadata={"initial_state": state})
             log.info("recording %s", path)
             return {"ok": True, "recording": True, "file": str(path)}
         if action == "stop":

@@ -25,6 +25,7 @@ long the stages took (reported, never used to decide anything).
 from __future__ import annotations
 
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import partial
@@ -71,6 +72,7 @@ class TickInfo:
     events: list[Event] = field(default_factory=list)
     input_to_command_ns: int | None = None
     nonfinite_blocked: int = 0
+    engage: dict[str, bool] = field(default_factory=dict)
 
 
 @dataclass
@@ -153,6 +155,7 @@ class Pipeline:
                 HandGate(cfg.gate, N_HAND_THETA, len(hidx), self.stale_ns),
             )
         self._snap = SlotSnapshot()
+        self._engage_requests: deque[tuple[str, bool]] = deque()
         self._targets: dict[str, ArmTarget | None] = {}
         self.info = TickInfo()
         self.ticks = 0
@@ -161,10 +164,14 @@ class Pipeline:
     # -- state -------------------------------------------------------------------------------
 
     def request_engage(self, arm: str, engaged: bool) -> None:
-        """Engage/disengage an arm from outside (page button, HTTP API)."""
+        """Engage/disengage an arm from outside (page button, HTTP API); thread-safe.
+
+        Applied at the start of the next tick and recorded with it (``/command/joints``
+        ``engage``), so replay applies it at the same tick.
+        """
         if arm not in self.arms:
             raise ValueError(f"arm {arm!r}: this robot's arms are {sorted(self.arms)}")
-        self.arms[arm].teleop.request_engage(engaged)
+        self._engage_requests.append((arm, bool(engaged)))
 
     def engaged(self) -> dict[str, bool]:
         return {side: a.teleop.intent.engaged for side, a in self.arms.items()}
@@ -225,6 +232,11 @@ class Pipeline:
         info.events.clear()
         info.ik = None
         info.input_to_command_ns = None
+        info.engage.clear()
+        while self._engage_requests:
+            arm_name, on = self._engage_requests.popleft()
+            self.arms[arm_name].teleop.request_engage(on)
+            info.engage[arm_name] = on
         stage = info.stage_ns
         t0 = time.perf_counter_ns()
         snap = self._snap
@@ -437,6 +449,7 @@ class Pipeline:
                 "position": self.q_cmd.tolist(),
                 "tick": info.index,
                 "ingest_count": info.ingest_count,
+                "engage": dict(info.engage) if info.engage else None,
             },
         )
         q = self.sim.q_rad(self._q_meas)

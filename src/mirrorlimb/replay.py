@@ -1,0 +1,255 @@
+"""Replay a recorded episode through the same pipeline, on a simulated clock.
+
+An episode's ``/input/raw`` holds every wire payload the daemon took in (Socket.IO frames as
+their JSON text, UDP datagrams as bytes) with its receive time. Replay feeds them through the
+same decoders (``transport.web.ingest_payload``, ``UdpHandReceiver.replay_datagram``) into a
+fresh :class:`~mirrorlimb.transport.streams.InputHub`, and runs
+:class:`~mirrorlimb.pipeline.Pipeline` at the recorded tick times, as fast as it goes.
+
+Exactness: every recorded tick (``/command/joints``) carries the hub's ingest count it saw;
+before replaying that tick, payloads are fed until the replayed hub has taken in the same number
+of samples, so each tick sees exactly the samples it saw live. The pipeline starts from the
+state recorded in the episode's metadata (``initial_state``: commanded and simulated joints),
+and engage requests from the page or the API are applied at the ticks that recorded them.
+An episode that starts with the daemon (``serve --record``, ``demo``) or while both arms are
+disengaged therefore replays identically: same input, same commands (the check's default
+tolerance is 1e-9 rad). One started while an arm is engaged starts with teleop and gate state
+replay cannot know (engage anchors, filters); its first engaged motion may then differ.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import math
+import tempfile
+import time
+import tomllib
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mirrorlimb import __version__, config
+from mirrorlimb.errors import RecordingError
+from mirrorlimb.pipeline import Pipeline
+from mirrorlimb.record import EpisodeReader, Recorder, _open_reader
+from mirrorlimb.robots import load_robot
+from mirrorlimb.transport.streams import InputHub
+from mirrorlimb.transport.udp import UdpHandReceiver
+from mirrorlimb.transport.web import ingest_payload
+
+DEFAULT_TOLERANCE_RAD = 1e-9
+
+
+@dataclass
+class Mismatch:
+    tick: int
+    t_ns: int
+    joint: str
+    recorded: float
+    replayed: float
+
+
+@dataclass
+class ReplayResult:
+    """What a replay did; ``ok`` is False when ``--check`` found a difference."""
+
+    file: str
+    robot: str
+    ticks: int = 0
+    raw_payloads: int = 0
+    max_abs_diff_rad: float = 0.0
+    mismatched_ticks: int = 0
+    first_mismatches: list[Mismatch] = field(default_factory=list)
+    sim_duration_s: float = 0.0
+    wall_s: float = 0.0
+    out: str | None = None
+    starved_ticks: int = 0
+
+    @property
+    def speed_x(self) -> float:
+        return self.sim_duration_s / self.wall_s if self.wall_s > 0 else math.inf
+
+    @property
+    def ok(self) -> bool:
+        return self.mismatched_ticks == 0 and self.starved_ticks == 0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "file": self.file,
+            "robot": self.robot,
+            "ticks": self.ticks,
+            "raw_payloads": self.raw_payloads,
+            "duration_s": round(self.sim_duration_s, 3),
+            "wall_s": round(self.wall_s, 3),
+            "speed_x_real_time": round(self.speed_x, 1),
+            "max_abs_diff_rad": self.max_abs_diff_rad,
+            "mismatched_ticks": self.mismatched_ticks,
+            "starved_ticks": self.starved_ticks,
+            "out": self.out,
+        }
+
+
+def read_metadata(path: str | Path) -> dict[str, str]:
+    """The episode's ``mirrorlimb`` metadata record (written before any message)."""
+    reader = _open_reader(path)
+    for _ in reader.messages():
+        break
+    if not reader.metadata:
+        raise RecordingError(f"{path}: no mirrorlimb metadata record (not a MirrorLimb episode)")
+    return reader.metadata
+
+
+def _messages(path: Path, topic: str) -> Iterator[tuple[int, dict[str, Any]]]:
+    reader = EpisodeReader(path)
+    for _, t_ns, data in reader.messages({topic}):
+        yield t_ns, json.loads(data)
+
+
+def _raw_payload(msg: dict[str, Any]) -> bytes | str:
+    if msg.get("encoding") == "base64":
+        return base64.b64decode(msg["payload"])
+    return str(msg["payload"])
+
+
+def replay(
+    path: str | Path,
+    *,
+    out: str | Path | None = None,
+    check: bool = False,
+    tolerance_rad: float = DEFAULT_TOLERANCE_RAD,
+    max_reported: int = 10,
+) -> ReplayResult:
+    """Re-run ``path``'s input through the pipeline; compare commands when ``check``."""
+    src = Path(path)
+    meta = read_metadata(src)
+    try:
+        cfg = config.from_dict(tomllib.loads(meta["config"]))
+    except (KeyError, tomllib.TOMLDecodeError) as exc:
+        raise RecordingError(f"{src}: the recorded configuration cannot be read: {exc}") from exc
+    robot = load_robot(meta.get("robot", cfg.robot), cfg.sim)
+    result = ReplayResult(file=str(src), robot=robot.name)
+    hub = InputHub()
+    pipeline = Pipeline(cfg, robot, hub)
+    base = 0
+    if "initial_state" in meta:
+        state = json.loads(meta["initial_state"])
+        pipeline.restore(state)
+        base = int(state.get("ingest_count", 0))
+    udp = UdpHandReceiver(cfg.udp, hub, token="")
+    names = robot.joint_names
+
+    recorder: Recorder | None = None
+    tmpdir: tempfile.TemporaryDirectory[str] | None = None
+    if out is not None:
+        tmpdir = tempfile.TemporaryDirectory(prefix="mirrorlimb-replay-", dir=Path(out).parent)
+        rcfg = config.replace(cfg, record__dir=tmpdir.name)
+        recorder = Recorder(
+            rcfg.record,
+            robot=robot.name,
+            config_text=meta["config"],
+            version=__version__,
+            extra_metadata={"replayed_from": src.name, "joint_names": ",".join(names)},
+        )
+        recorder.start(metadata={"initial_state": pipeline.initial_state()})
+        pipeline.recorder = recorder
+
+    raws = _messages(src, "/input/raw")
+    max_bytes = cfg.server.max_message_bytes
+    t_first: int | None = None
+    t_last = 0
+    wall0 = time.perf_counter()
+    try:
+        for t_ns, cmd in _messages(src, "/command/joints"):
+            target = int(cmd.get("ingest_count", 0)) - base
+            while hub.ingest_count < target:
+                nxt = next(raws, None)
+                if nxt is None:
+                    break
+                recv_ns, raw = nxt
+                payload = _raw_payload(raw)
+                source = str(raw.get("source", ""))
+                if recorder is not None:
+                    recorder.write_raw(source, recv_ns, payload)
+                if source == "udp":
+                    udp.replay_datagram(
+                        payload if isinstance(payload, bytes) else payload.encode(), recv_ns
+                    )
+                else:
+                    ingest_payload(hub, source, payload, recv_ns, max_bytes)
+                result.raw_payloads += 1
+            if hub.ingest_count != target:
+                result.starved_ticks += 1
+            for arm, on in (cmd.get("engage") or {}).items():
+                pipeline.request_engage(arm, bool(on))
+            pipeline.tick(t_ns)
+            if t_first is None:
+                t_first = t_ns
+            t_last = t_ns
+            if check:
+                _compare(result, cmd, pipeline.q_cmd, names, t_ns, tolerance_rad, max_reported)
+            result.ticks += 1
+    finally:
+        result.wall_s = time.perf_counter() - wall0
+        if recorder is not None:
+            written = recorder.stop()
+            recorder.close()
+            if written is not None and out is not None:
+                Path(written).replace(out)
+                result.out = str(out)
+        if tmpdir is not None:
+            tmpdir.cleanup()
+        pipeline.sim.close()
+    if t_first is not None:
+        result.sim_duration_s = (t_last - t_first) / 1e9 + pipeline.period_s
+    return result
+
+
+def _compare(
+    result: ReplayResult,
+    cmd: dict[str, Any],
+    q: np.ndarray,
+    names: tuple[str, ...],
+    t_ns: int,
+    tol: float,
+    max_reported: int,
+) -> None:
+    recorded = np.array([np.nan if v is None else v for v in cmd["position"]], dtype=np.float64)
+    if recorded.shape != q.shape:
+        raise RecordingError(
+            f"tick {result.ticks}: recorded command has {recorded.size} joints, "
+            f"this robot has {q.size}"
+        )
+    diff = np.abs(recorded - q)
+    diff[np.isnan(diff)] = np.inf
+    worst = float(diff.max()) if diff.size else 0.0
+    result.max_abs_diff_rad = max(result.max_abs_diff_rad, worst)
+    if worst > tol:
+        result.mismatched_ticks += 1
+        if len(result.first_mismatches) < max_reported:
+            j = int(np.argmax(diff))
+            result.first_mismatches.append(
+                Mismatch(result.ticks, t_ns, names[j], float(recorded[j]), float(q[j]))
+            )
+
+
+def format_diff(result: ReplayResult) -> str:
+    """A readable account of where a checked replay differed."""
+    lines = [
+        f"replay differs from the recording: {result.mismatched_ticks} of {result.ticks} ticks "
+        f"(largest difference {result.max_abs_diff_rad:.3g} rad)"
+    ]
+    if result.starved_ticks:
+        lines.append(
+            f"{result.starved_ticks} ticks could not be fed the samples they saw live "
+            "(the recording lost /input/raw messages, or a decoder rejected what it accepted live)"
+        )
+    for m in result.first_mismatches:
+        lines.append(
+            f"  tick {m.tick} (t={m.t_ns / 1e9:.3f} s): {m.joint} recorded {m.recorded:.6f}, "
+            f"replayed {m.replayed:.6f} (diff {abs(m.recorded - m.replayed):.3g})"
+        )
+    return "\n".join(lines)
