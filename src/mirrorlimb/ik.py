@@ -329,8 +329,9 @@ class ArmIK:
         np.multiply(a.J[3:], w_rot, out=A[3:])
 
     def _converged(self, pos_err: float, rot_err: float) -> bool:
+        # orientation_weight 0 means position only, whatever position_only says
         return pos_err <= self.cfg.tolerance_m and (
-            self.cfg.position_only or rot_err <= self.cfg.tolerance_rad
+            self._w_rot == 0.0 or rot_err <= self.cfg.tolerance_rad
         )
 
     def _step(self, a: _Arm, q_arm: F64, cost: float, posture: bool) -> None:
