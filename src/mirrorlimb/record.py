@@ -824,7 +824,9 @@ def summarize(path: str | Path) -> dict[str, Any]:
         "complete": reader.complete,
         "truncated": reader.truncated,
         "truncation": reader.truncation,
-        "metadata": {k: v for k, v in reader.metadata.items() if k != "config"},
+        "metadata": {
+            k: v for k, v in reader.metadata.items() if k not in ("config", "initial_state")
+        },
         "start_ns": t_min,
         "end_ns": t_max,
         "duration_s": duration_s,

@@ -1,0 +1,122 @@
+"""``mirrorlimb demo``: the whole pipeline with a synthetic operator, no headset needed.
+
+Starts the real daemon on loopback (HTTPS + Socket.IO, UDP, control loop, recorder), records
+one episode from its first tick, and runs the synthetic operator against it over the real
+protocols: a reach, grasp, lift and place with the controller (Socket.IO over TLS), then the
+same with hand tracking (authenticated UDP hand packets). Prints a summary and exits 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import io
+import json
+import logging
+from typing import Any
+
+from mirrorlimb import config
+from mirrorlimb.cli import overrides_from_args
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--no-hands", action="store_true", help="only the controller phase (shorter)")
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("-v", "--verbose", action="store_true", help="log at INFO level")
+
+
+async def run_demo(cfg: config.Config, *, hands: bool = True) -> dict[str, Any]:
+    """Run the demo; returns the summary (what ``mirrorlimb demo`` prints)."""
+    from mirrorlimb.daemon import Daemon
+    from mirrorlimb.operator import run_demo_operator
+    from mirrorlimb.record import summarize
+
+    banner = io.StringIO()
+    daemon = Daemon(cfg, record_on_start=True, out=banner)
+    await daemon.start()
+    try:
+        assert daemon.web is not None and daemon.udp is not None and daemon.cert is not None
+        report = await run_demo_operator(
+            "127.0.0.1",
+            daemon.web.port,
+            daemon.udp.port,
+            daemon.token,
+            cafile=daemon.cert.path,
+            engage=daemon._api_engage,
+            hands=hands,
+        )
+        status = daemon.status()
+    finally:
+        await daemon.shutdown()
+    episode = daemon.last_episode
+    summary: dict[str, Any] = {
+        "robot": daemon.robot.name,
+        "operator": {
+            "phases": report.phases,
+            "controller_frames_sent": report.controller_frames,
+            "hand_packets_sent": report.hand_packets,
+        },
+        "streams": status["streams"],
+        "control": status["control"],
+        "gate": {
+            side: {k: v for k, v in counts.items() if v} for side, counts in status["gate"].items()
+        },
+        "episode": str(episode) if episode is not None else None,
+    }
+    if episode is not None:
+        info = summarize(episode)
+        summary["recording"] = {
+            "duration_s": info.get("duration_s"),
+            "messages": info.get("messages"),
+            "latency_ms": info.get("latency_ms", {}),
+        }
+    return summary
+
+
+def _print_summary(s: dict[str, Any]) -> None:
+    c = s["control"]
+    print(
+        f"demo finished: robot {s['robot']}, operator phases {', '.join(s['operator']['phases'])}"
+    )
+    print(
+        f"  operator sent {s['operator']['controller_frames_sent']} controller frames, "
+        f"{s['operator']['hand_packets_sent']} hand packets"
+    )
+    for name, st in s["streams"].items():
+        if st["frames"] or st["dropped"]:
+            print(f"  stream {name}: {st['frames']} frames, {st['dropped']} dropped")
+    print(
+        f"  control: {c['ticks']} ticks at {c['rate_hz']} Hz, tick p50 {c['tick_ms_p50']} ms "
+        f"p99 {c['tick_ms_p99']} ms, real-time factor {c['real_time_factor']}"
+    )
+    for side, counts in s["gate"].items():
+        if counts:
+            print(f"  gate {side}: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
+    rec = s.get("recording")
+    if rec:
+        lat = rec.get("latency_ms", {}).get("metrics.input_to_command_ms")
+        if lat:
+            print(f"  input-to-command latency p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms")
+        print(f"  episode: {s['episode']} ({rec['duration_s']:.1f} s, {rec['messages']} messages)")
+        print(f"  replay it: mirrorlimb replay {s['episode']} --check")
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    overrides = {
+        "server.host": "127.0.0.1",
+        "server.port": 0,
+        "udp.host": "127.0.0.1",
+        "udp.port": 0,
+        **overrides_from_args(args),
+    }
+    cfg = config.load(args.config, overrides)
+    summary = asyncio.run(run_demo(cfg, hands=not args.no_hands))
+    if args.json:
+        print(json.dumps(summary, indent=2, default=str))
+    else:
+        _print_summary(summary)
+    return 0
