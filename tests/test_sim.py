@@ -61,7 +61,7 @@ def test_every_joint_tracks_a_step(
     error = np.abs(s.q_rad() - target)
     assert np.all(error < 0.05 * span + 0.01), dict(zip(r.joint_names, error.round(4), strict=True))
     assert float(np.abs(s.qd_rad_s()).max()) < 0.05  # settled
-    assert peak_speed < 20.0  # no blow-up
+    assert peak_speed < 40.0  # no blow-up (a light finger may briefly reach ~20 rad/s)
     assert s.time_s == pytest.approx(1.5)
 
 

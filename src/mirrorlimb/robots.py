@@ -663,6 +663,13 @@ class Robot:
             else:
                 geom.contype, geom.conaffinity = COL_TORSO, torso_aff
 
+        # Gravity compensation on the robot's bodies, as the real robots' joint controllers
+        # do: without it the position actuators sag by several millimetres under the arm's
+        # weight and the wrist misses its target. Scene objects keep their weight.
+        for body in spec.bodies:
+            if body.name and body.name != "world":
+                body.gravcomp = 1.0
+
         groups = {j: g for g in d.actuators for j in g.joints}
         lo, hi = self.q_lower_rad, self.q_upper_rad
         for i, jname in enumerate(self.joint_names):

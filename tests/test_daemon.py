@@ -1,0 +1,204 @@
+"""The daemon end to end, over real sockets on loopback: Socket.IO over TLS and UDP in, the
+real control loop, IK and MuJoCo out."""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import AsyncIterator, Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from mirrorlimb import config
+from mirrorlimb.daemon import Daemon
+from mirrorlimb.operator import ControllerOperator, ControllerState, webxr_delta
+from mirrorlimb.robots import Robot, load_robot
+from mirrorlimb.synthetic_hand import PRESETS, SyntheticHandSender
+
+TOKEN = "daemon-test-token-0123"
+P0 = {"right": np.array([0.2, 1.0, -0.3]), "left": np.array([-0.2, 1.0, -0.3])}
+
+
+@pytest.fixture(scope="session")
+def g1() -> Robot:
+    return load_robot("g1_dex")
+
+
+@pytest.fixture
+async def daemon(g1: Robot, tmp_path: Path) -> AsyncIterator[Daemon]:
+    cfg = config.load(
+        overrides={
+            "server.host": "127.0.0.1",
+            "server.port": 0,
+            "udp.host": "127.0.0.1",
+            "udp.port": 0,
+            "server.token": TOKEN,
+            "record.dir": str(tmp_path / "rec"),
+        }
+    )
+    d = Daemon(cfg, robot=g1, out=io.StringIO())
+    await d.start()
+    try:
+        yield d
+    finally:
+        await d.shutdown()
+
+
+async def _operator(d: Daemon) -> ControllerOperator:
+    assert d.web is not None and d.cert is not None
+    op = ControllerOperator(f"https://127.0.0.1:{d.web.port}", TOKEN, cafile=d.cert.path)
+    await op.connect()
+    return op
+
+
+def _ee(d: Daemon, side: str) -> np.ndarray:
+    return d.pipeline.sim.ee_pose(side)[0].copy()
+
+
+def _path(
+    deltas: Mapping[str, np.ndarray], move_s: float, squeeze_until_s: float
+) -> Callable[[float], dict[str, ControllerState]]:
+    """Engage at 0.3 s, move each side's wrist by ``deltas`` (robot frame) over ``move_s``."""
+
+    def script(t: float) -> dict[str, ControllerState]:
+        out = {}
+        for side, d in deltas.items():
+            s = min(max((t - 0.3) / move_s, 0.0), 1.0)
+            pos = P0[side] + webxr_delta(d * s)
+            squeeze = 1.0 if 0.3 <= t <= squeeze_until_s else 0.0
+            out[side] = ControllerState(pos, squeeze=squeeze)
+        return out
+
+    return script
+
+
+async def test_engaged_controller_moves_wrist_then_release_holds(daemon: Daemon) -> None:
+    start = _ee(daemon, "right")
+    delta = np.array([0.04, 0.03, 0.03])
+    op = await _operator(daemon)
+    try:
+        # engage, move 5.8 cm over 1.5 s, keep holding 1 s to settle
+        await op.run(_path({"right": delta}, 1.5, squeeze_until_s=2.8), duration_s=2.8)
+        settled = _ee(daemon, "right")
+        assert np.linalg.norm(settled - (start + delta)) < 0.01
+        # release and keep moving the controller back: the robot holds
+        await op.run(_path({"right": -delta}, 0.5, squeeze_until_s=-1.0), duration_s=1.0)
+        held = _ee(daemon, "right")
+        assert np.linalg.norm(held - settled) < 0.003
+    finally:
+        await op.close()
+    status = daemon.status()
+    assert status["streams"]["webxr_handle"]["frames"] >= 300
+    assert status["gate"]["right"]["executed"] > 0
+    rs = status["robot_state"]
+    assert set(rs["wrists"]) == {"left", "right"} and len(rs["joints"]) == 28
+    assert 0.0 <= rs["hands"]["right"]["closure"] <= 1.0
+
+
+async def test_stale_stream_holds(daemon: Daemon) -> None:
+    op = await _operator(daemon)
+    try:
+        delta = np.array([0.0, 0.0, 0.04])
+        await op.run(_path({"right": delta}, 0.6, squeeze_until_s=10.0), duration_s=1.2)
+    finally:
+        await op.close()  # the stream stops mid-engagement, squeeze still "held"
+    await asyncio.sleep(0.3)  # past the 150 ms stale timeout
+    a = _ee(daemon, "right")
+    await asyncio.sleep(1.0)
+    b = _ee(daemon, "right")
+    assert np.linalg.norm(b - a) < 0.002  # holds, no drift
+    # losing the stream ends the engagement: when it returns (squeeze still held) the arm
+    # re-anchors where it stands instead of jumping after the controller
+    assert not daemon.pipeline.engaged()["right"]
+
+
+async def test_both_arms_together(daemon: Daemon) -> None:
+    start = {s: _ee(daemon, s) for s in ("left", "right")}
+    deltas = {"right": np.array([0.03, -0.02, 0.02]), "left": np.array([0.03, 0.02, 0.02])}
+    op = await _operator(daemon)
+    try:
+        await op.run(_path(deltas, 1.0, squeeze_until_s=2.2), duration_s=2.2)
+    finally:
+        await op.close()
+    for side, d in deltas.items():
+        assert np.linalg.norm(_ee(daemon, side) - (start[side] + d)) < 0.01, side
+
+
+def _tip_gap(d: Daemon, side: str) -> float:
+    sim = d.pipeline.sim
+    return float(
+        np.linalg.norm(
+            sim.site_position(f"{side}_thumb_tip") - sim.site_position(f"{side}_index_tip")
+        )
+    )
+
+
+async def test_udp_hand_pinch_closes_dex3_thumb_and_index(daemon: Daemon) -> None:
+    assert daemon.udp is not None
+    wrist = np.array([0.3, -0.2, 0.95])
+    ident = np.array([0.0, 0.0, 0.0, 1.0])
+    phase = {"shape": PRESETS["open"]}
+
+    def script(t: float) -> dict[str, Any]:
+        return {"right": (phase["shape"], wrist, ident)}
+
+    sender = SyntheticHandSender("127.0.0.1", daemon.udp.port, token=TOKEN, script=script)
+    await sender.start()
+    try:
+        await asyncio.sleep(0.4)
+        daemon.pipeline.request_engage("right", True)
+        await asyncio.sleep(1.0)
+        open_gap = _tip_gap(daemon, "right")
+        phase["shape"] = PRESETS["pinch"]
+        await asyncio.sleep(1.5)
+        pinch_gap = _tip_gap(daemon, "right")
+    finally:
+        await sender.close()
+    assert daemon.pipeline.engaged()["right"]
+    assert pinch_gap < open_gap - 0.02, (open_gap, pinch_gap)
+    assert daemon.status()["streams"]["udp_hand"]["frames"] > 100
+
+
+async def test_api_engage_rejects_unknown_arm(daemon: Daemon) -> None:
+    with pytest.raises(ValueError, match="arms are"):
+        daemon._api_engage("middle", True)
+
+
+@pytest.mark.slow
+def test_serve_prints_url_and_exits_0_on_sigterm(tmp_path: Path) -> None:
+    env = {**os.environ, "MIRRORLIMB_DATA_DIR": str(tmp_path / "data")}
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "mirrorlimb.cli", "serve", "--robot", "panda",
+         "--host", "127.0.0.1", "--port", "0", "--udp-port", "0",
+         "--record-dir", str(tmp_path / "rec"), "--token", TOKEN],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+    )  # fmt: skip
+    try:
+        assert proc.stdout is not None
+        lines = []
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            lines.append(line)
+            if line.startswith("episodes go to"):
+                break
+        text = "".join(lines)
+        assert re.search(
+            r"^open on the headset: https://127\.0\.0\.1:\d+/\?token=" + TOKEN, text, re.MULTILINE
+        ), text
+        assert "certificate SHA-256" in text and "UDP hand stream on port" in text
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
