@@ -116,11 +116,13 @@ class TeleopConfig:
     """Operator intent: clutch, relative motion, fine-tune, closure."""
 
     mode_left: str = _f(
-        "auto", choices=("auto", "handle", "hand"),
+        "auto",
+        choices=("auto", "handle", "hand"),
         doc="input of the left arm; auto = controller when one is tracked, else the hand",
     )
     mode_right: str = _f(
-        "auto", choices=("auto", "handle", "hand"),
+        "auto",
+        choices=("auto", "handle", "hand"),
         doc="input of the right arm; auto = controller when one is tracked, else the hand",
     )
     motion_scale: float = _f(1.0, lo=0.05, hi=10.0, doc="robot motion per metre of hand motion")
@@ -138,12 +140,18 @@ class TeleopConfig:
     stick_deadzone: float = _f(0.15, lo=0.0, hi=0.9, doc="thumbstick deflection ignored")
     home_speed_m_s: float = _f(0.10, lo=0.01, hi=1.0, doc="speed of the move-home chord")
     home_speed_rad_s: float = _f(0.5, lo=0.01, hi=5.0, doc="joint speed of the move-home chord")
-    discard_hold_ms: float = _f(1000.0, lo=100.0, hi=10000.0,
-                                doc="left thumbstick press held this long discards the episode")
-    gesture_pinch_m: float = _f(0.025, lo=0.005, hi=0.1,
-                                doc="thumb-little tip distance that counts as the engage pinch")
-    gesture_hold_ms: float = _f(500.0, lo=50.0, hi=5000.0,
-                                doc="engage pinch held this long toggles engagement")
+    discard_hold_ms: float = _f(
+        1000.0,
+        lo=100.0,
+        hi=10000.0,
+        doc="left thumbstick press held this long discards the episode",
+    )
+    gesture_pinch_m: float = _f(
+        0.025, lo=0.005, hi=0.1, doc="thumb-little tip distance that counts as the engage pinch"
+    )
+    gesture_hold_ms: float = _f(
+        500.0, lo=50.0, hi=5000.0, doc="engage pinch held this long toggles engagement"
+    )
     workspace_half_extent_m: float = _f(
         0.6, lo=0.05, hi=5.0, doc="wrist targets are clipped to this box around the home pose"
     )
@@ -233,14 +241,14 @@ class RetargetConfig:
     pinch_weight: float = _f(
         10.0, lo=0.0, hi=1000.0, doc="weight of the pinch prior (robot thumb-index together)"
     )
-    damping: float = _f(
-        1e-4, lo=1e-9, hi=1.0, doc="initial Levenberg-Marquardt damping, m^2/rad^2"
-    )
+    damping: float = _f(1e-4, lo=1e-9, hi=1.0, doc="initial Levenberg-Marquardt damping, m^2/rad^2")
     step_tol_rad: float = _f(
         5e-4, lo=1e-9, hi=0.1, doc="the optimiser stops when no joint step exceeds this"
     )
     restart_tol_m: float = _f(
-        0.002, lo=0.0, hi=1.0,
+        0.002,
+        lo=0.0,
+        hi=1.0,
         doc="tip error after which the optimiser retries from another seed; 0 = never",
     )
     gripper_closed_pinch_m: float = _f(

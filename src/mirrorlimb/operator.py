@@ -15,6 +15,7 @@ Times here are wall-clock (``time.monotonic``): this is a client of the real dae
 from __future__ import annotations
 
 import asyncio
+import itertools
 import json
 import logging
 import ssl
@@ -115,7 +116,7 @@ def task_at(t: float) -> tuple[F64, float]:
     """The task's robot-frame wrist displacement (m) and closure 0..1 at ``t`` seconds."""
     if t <= _TASK[0][0]:
         return np.array(_TASK[0][1]), _TASK[0][2]
-    for (ta, da, ca), (tb, db, cb) in zip(_TASK, _TASK[1:], strict=False):
+    for (ta, da, ca), (tb, db, cb) in itertools.pairwise(_TASK):
         if t <= tb:
             s = _ramp(t, ta, tb)
             d = np.array(da) + s * (np.array(db) - np.array(da))

@@ -324,7 +324,8 @@ class Recorder:
         ``t_ns`` is the wall-clock start time (Unix ns) used in the file name and metadata
         (default: now). ``metadata`` adds this episode's entries to the ``mirrorlimb``
         metadata record (non-string values are stored as JSON text, e.g. the pipeline's
-        initial state that replay restores). An episode already open is stopped first. Raises RecordingError if the
+        initial state that replay restores). An episode already open is stopped first.
+        Raises RecordingError if the
         directory or file cannot be created (the error is also in ``stats()``).
         """
         with self._lifecycle:

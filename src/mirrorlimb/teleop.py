@@ -73,7 +73,8 @@ class ArmIntent:
     input sample arrived this tick (the gate sees only fresh samples). ``theta`` holds the
     operator's raw angles for the arm gate's layer 3: the input's rotation vector relative to
     the engage point (rad) and, in handle mode, the closure input (0 in hand mode; finger
-    angles go to the hand gate, computed from ``hand_joints_m``). ``home`` asks for a slow move home.
+    angles go to the hand gate, computed from ``hand_joints_m``). ``home`` asks for a slow move
+    home.
     """
 
     source: Source = Source.NONE

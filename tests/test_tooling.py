@@ -1,0 +1,33 @@
+"""The code base stays lint-, format- and type-clean (ruff, mypy --strict on src/)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", *args], cwd=ROOT, capture_output=True, text=True, timeout=600
+    )
+
+
+def test_ruff_lint() -> None:
+    out = _run("ruff", "check", "src", "tests", "benchmarks")
+    assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_ruff_format() -> None:
+    out = _run("ruff", "format", "--check", "src", "tests", "benchmarks")
+    assert out.returncode == 0, out.stdout + out.stderr
+
+
+@pytest.mark.slow
+def test_mypy_strict() -> None:
+    out = _run("mypy")
+    assert out.returncode == 0, out.stdout + out.stderr
