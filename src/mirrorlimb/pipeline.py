@@ -441,17 +441,16 @@ class Pipeline:
                 )
         if info.ik is not None:
             rec.write("/ik", t_ns, partial(mcap_schemas.ik_message, info.ik))
-        rec.write(
-            "/command/joints",
-            t_ns,
-            {
-                "names": names if info.index == 0 else None,
-                "position": self.q_cmd.tolist(),
-                "tick": info.index,
-                "ingest_count": info.ingest_count,
-                "engage": dict(info.engage) if info.engage else None,
-            },
-        )
+        cmd: dict[str, Any] = {
+            "position": self.q_cmd.tolist(),
+            "tick": info.index,
+            "ingest_count": info.ingest_count,
+        }
+        if info.index == 0:
+            cmd["names"] = names
+        if info.engage:
+            cmd["engage"] = dict(info.engage)
+        rec.write("/command/joints", t_ns, cmd)
         q = self.sim.q_rad(self._q_meas)
         rec.write(
             "/state/joints",
