@@ -16,9 +16,8 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
-from test_episode import record_session  # noqa: E402
-
 from mirrorlimb.robots import load_robot  # noqa: E402
+from test_episode import record_session  # noqa: E402
 
 
 def main() -> int:
