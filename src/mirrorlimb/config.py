@@ -280,6 +280,9 @@ class RecordConfig:
     camera_width: int = _f(320, lo=16, hi=3840, doc="camera image width, px")
     camera_height: int = _f(240, lo=16, hi=2160, doc="camera image height, px")
     jpeg_quality: int = _f(85, lo=1, hi=100, doc="JPEG quality")
+    cameras: tuple[str, ...] = _f(
+        (), doc="cameras to record (names in the robot's model); empty = all of them"
+    )
     chunk_max_age_s: float = _f(
         0.5,
         lo=0.01,
