@@ -202,3 +202,28 @@ def test_serve_prints_url_and_exits_0_on_sigterm(tmp_path: Path) -> None:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+async def test_viewer_without_display_says_so_and_runs_headless(
+    g1: Robot, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    cfg = config.load(
+        overrides={
+            "server.host": "127.0.0.1",
+            "server.port": 0,
+            "udp.host": "127.0.0.1",
+            "udp.port": 0,
+            "record.dir": str(tmp_path),
+        }
+    )
+    out = io.StringIO()
+    d = Daemon(cfg, robot=g1, viewer=True, out=out)
+    await d.start()
+    try:
+        await asyncio.sleep(0.2)
+        assert d.control.running and d.control.ticks > 5
+    finally:
+        await d.shutdown()
+    assert "--viewer: no display here" in out.getvalue()
