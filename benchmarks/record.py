@@ -10,8 +10,8 @@ Three phases, all with a realistic message mix per 100 Hz control tick: 8 tick t
   writer thread runs (p99/max of the work duration vs. a baseline with no recorder).
 - ``throughput``: the same mix written as fast as possible into a large queue; messages/s and
   MB/s from the first write until stop() has finished the file.
-- ``replay``: replay speed of the realtime phase's episode; null until ``_replay`` is written
-  with the replay stage.
+- ``replay``: replay speed (x real time, no cameras) of the checked-in daemon episode
+  (tests/data/demo_episode.mcap), replayed with ``--check``.
 
 Usage: python benchmarks/record.py [--quick]
 """
@@ -267,10 +267,26 @@ def _throughput(rec: Recorder, n_ticks: int, jpeg: list[bytes], raw: str) -> dic
     }
 
 
-def _replay(path: Path) -> dict[str, Any] | None:
-    """Replay speed of the episode at ``path`` (to be filled in with the replay stage)."""
-    del path
-    return None
+def _replay() -> dict[str, Any]:
+    """Replay speed (x real time, no cameras) of the checked-in daemon episode, with --check."""
+    from mirrorlimb.replay import replay
+
+    path = Path(__file__).resolve().parents[1] / "tests" / "data" / "demo_episode.mcap"
+    best = None
+    for _ in range(2):  # best of two: the first pass also warms caches
+        r = replay(path, check=True)
+        if best is None or r.wall_s < best.wall_s:
+            best = r
+    assert best is not None
+    return {
+        "episode": path.name,
+        "ticks": best.ticks,
+        "episode_s": round(best.sim_duration_s, 3),
+        "wall_s": round(best.wall_s, 3),
+        "speed_x_real_time": round(best.speed_x, 1),
+        "check_ok": best.ok,
+        "target_x": 20,
+    }
 
 
 def main() -> int:
@@ -310,7 +326,7 @@ def main() -> int:
             version="bench",
         )
         thr = _throughput(big, n_ticks, jpeg, raw)
-        replay = _replay(Path(path))
+        replay = _replay()
     result = {
         "benchmark": "record",
         "quick": args.quick,
