@@ -99,6 +99,10 @@ async def test_engaged_controller_moves_wrist_then_release_holds(daemon: Daemon)
     status = daemon.status()
     assert status["streams"]["webxr_handle"]["frames"] >= 300
     assert status["gate"]["right"]["executed"] > 0
+    assert status["recording"]["state"] == "idle" and status["engaged"] == {
+        "left": False,
+        "right": False,
+    }
     rs = status["robot_state"]
     assert set(rs["wrists"]) == {"left", "right"} and len(rs["joints"]) == 28
     assert 0.0 <= rs["hands"]["right"]["closure"] <= 1.0

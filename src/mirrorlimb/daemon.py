@@ -395,14 +395,19 @@ class Daemon:
         control = self.control.snapshot(now)
         wall = (now - self.control.start_ns) / NS if self.control.start_ns else 0.0
         control["real_time_factor"] = round(p.sim.time_s / wall, 3) if wall > 0 else 0.0
+        recording = self.recorder.stats()
+        recording["state"] = (
+            "error" if recording.get("error") else "recording" if recording["recording"] else "idle"
+        )
         return {
             "robot": self.robot.name,
             "version": __version__,
+            "engaged": p.engaged(),
             "streams": self.hub.snapshot(now),
             "udp": self.udp.snapshot() if self.udp is not None else {},
             "gate": gate,
             "control": control,
-            "recording": self.recorder.stats(),
+            "recording": recording,
             "robot_state": self._robot_state,
         }
 
