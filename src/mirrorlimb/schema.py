@@ -7,7 +7,10 @@ wire are ``[x, y, z, w]``. ``timestamp`` is Unix time in milliseconds.
 
 Decoding validates everything (types, lengths, finiteness, quaternion norm, handedness, joint
 names and order) and raises :class:`~mirrorlimb.errors.ProtocolError` with a stable ``reason``
-for drop counters. Decoded quaternions are renormalised. A hand may arrive with OpenXR's 26
+for drop counters. Decoded quaternions are renormalised. Each decoder first tries a fast path
+(plain Python checks on the parsed lists, then one numpy array per kind of number); anything it
+is not sure of (any invalid or unusual value) goes through the field-by-field checks, which
+produce the error. Both give bit-identical frames. A hand may arrive with OpenXR's 26
 joints or WebXR's 25 (no palm): the latter is converted to 26 with a derived palm
 (:func:`palm_from_webxr`), so a decoded :class:`Hand` always has the 26 OpenXR joints.
 """
@@ -17,7 +20,8 @@ from __future__ import annotations
 import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from itertools import chain
+from typing import Any, TypeGuard
 
 import numpy as np
 
@@ -232,6 +236,12 @@ def _decode_root(obj: Any, kind: str) -> tuple[int, int, Sequence[Any]]:
 
 def decode_handle_frame(obj: Any) -> HandleFrame:
     """Validate a parsed JSON object as a handle frame (WebXR frame, not yet converted)."""
+    frame = _fast_handle_frame(obj)
+    return frame if frame is not None else _checked_handle_frame(obj)
+
+
+def _checked_handle_frame(obj: Any) -> HandleFrame:
+    """Field-by-field validation: raises the first problem found (the reference decoder)."""
     timestamp, seq, data = _decode_root(obj, "handle-frame")
     handles = []
     for i, item in enumerate(data):
@@ -306,6 +316,12 @@ def _decode_joints(value: Any, where: str) -> tuple[F64, F64]:
 
 def decode_hand_frame(obj: Any) -> HandFrame:
     """Validate a parsed JSON object as a hand frame (26 OpenXR or 25 WebXR joints)."""
+    frame = _fast_hand_frame(obj)
+    return frame if frame is not None else _checked_hand_frame(obj)
+
+
+def _checked_hand_frame(obj: Any) -> HandFrame:
+    """Field-by-field validation: raises the first problem found (the reference decoder)."""
     timestamp, seq, data = _decode_root(obj, "hand-frame")
     hands = []
     for i, item in enumerate(data):
@@ -323,6 +339,257 @@ def decode_hand_frame(obj: Any) -> HandFrame:
             )
         )
     _check_unique_handedness(hands, "hand-frame.data")
+    return HandFrame(timestamp, tuple(hands), seq)
+
+
+# ---------------------------------------------------------------------------------------------
+# fast paths: accept exactly what the checked decoders accept, with the same numbers, or
+# return None (then the checked decoder runs and raises the precise error). They look only at
+# exact JSON types (dict, list, str, float, int, bool), so anything unusual takes the checked
+# path. Quaternion norms come from one row-wise dot product, ``np.vecdot``, which computes
+# exactly what ``np.linalg.norm`` of each row computes (both are BLAS dot products).
+
+_NUMBER_TYPES = frozenset((float, int))
+_FLOAT_TYPES = frozenset((float,))
+_DICT_TYPE = {dict}
+_LIST_TYPE = {list}
+_LEN3 = {3}
+_LEN4 = {4}
+_OPENXR_NAMES = list(OPENXR_JOINT_NAMES)
+_WEBXR_NAMES = list(WEBXR_JOINT_NAMES)
+_SMALL_INT = 1 << 52  # ints beyond this are beyond every range check: leave them to the checks
+
+
+def _numbers_ok(values: Sequence[Any]) -> bool:
+    """Every item is a float or a (small) int, never a bool."""
+    types = set(map(type, values))
+    if types <= _FLOAT_TYPES:
+        return True
+    if not types <= _NUMBER_TYPES:
+        return False
+    return all(-_SMALL_INT < v < _SMALL_INT for v in values if type(v) is int)
+
+
+def _fast_root(obj: Any) -> tuple[int, int, list[Any] | tuple[Any, ...]] | None:
+    if type(obj) is not dict:
+        return None
+    timestamp = obj.get("timestamp")
+    seq = obj.get("seq")
+    data = obj.get("data")
+    if type(timestamp) is not int or not 0 <= timestamp <= 2**63 - 1:
+        return None
+    if type(seq) is not int or not 0 <= seq <= 2**53:
+        return None
+    if (type(data) is not list and type(data) is not tuple) or len(data) > MAX_HANDS:
+        return None
+    return timestamp, seq, data
+
+
+def _fast_str(value: Any) -> TypeGuard[str]:
+    return type(value) is str and len(value) <= MAX_ID_CHARS
+
+
+def _fast_pose_lists(value: Any) -> tuple[list[Any], list[Any]] | None:
+    """(position, orientation) lists of a pose object whose shapes and types are right."""
+    if type(value) is not dict:
+        return None
+    pos = value.get("position")
+    quat = value.get("orientation")
+    if type(pos) is not list or len(pos) != 3 or type(quat) is not list or len(quat) != 4:
+        return None
+    return pos, quat
+
+
+def _fast_pose_values(pos: list[Any], quat: list[Any]) -> bool:
+    """Numbers, coordinates within MAX_COORD_M, quaternion components within +-2 (finite)."""
+    if not _numbers_ok(pos) or not _numbers_ok(quat):
+        return False
+    for v in pos:
+        if not -MAX_COORD_M <= v <= MAX_COORD_M:
+            return False
+    return all(-2.0 <= v <= 2.0 for v in quat)
+
+
+def _fast_quats(rows: list[list[Any]]) -> F64 | None:
+    """(n, 4) normalised quaternions, or None when a norm is off (or not a number)."""
+    q = np.array(rows, dtype=np.float64)
+    norms = np.sqrt(np.vecdot(q, q))
+    if not (np.abs(norms - 1.0) <= QUAT_NORM_TOLERANCE).all():
+        return None
+    q /= norms[:, None]
+    return q
+
+
+_FastHandle = tuple[str, str, tuple[str, ...], tuple[Button, ...], list[Any], list[list[Any]]]
+
+#: Buttons at rest or fully pressed recur in every frame; they are immutable, so share them.
+_BUTTON_CACHE: dict[tuple[bool, bool, float], Button] = {
+    (p, t, v): Button(p, t, v) for p in (False, True) for t in (False, True) for v in (0.0, 1.0)
+}
+
+
+def _fast_handle(h: Any) -> _FastHandle | None:
+    """A handle's checked parts (id, handedness, profiles, buttons, axes, pose lists
+    [pos, quat, ray_pos?, ray_quat?]); None when anything needs the checked path."""
+    if type(h) is not dict:
+        return None
+    profiles = h.get("profiles")
+    buttons_raw = h.get("buttons")
+    axes_raw = h.get("axes")
+    hid = h.get("id")
+    handedness = h.get("handedness")
+    if type(profiles) is not list or len(profiles) > MAX_PROFILES:
+        return None
+    if type(buttons_raw) is not list or len(buttons_raw) > MAX_BUTTONS:
+        return None
+    if type(axes_raw) is not list or len(axes_raw) > MAX_AXES or not _numbers_ok(axes_raw):
+        return None
+    if not _fast_str(hid) or type(handedness) is not str or handedness not in HANDEDNESS:
+        return None
+    for p in profiles:
+        if not _fast_str(p):
+            return None
+    buttons = []
+    cache = _BUTTON_CACHE
+    for b in buttons_raw:
+        if type(b) is not dict:
+            return None
+        pressed = b.get("pressed")
+        touched = b.get("touched")
+        value = b.get("value")
+        if type(pressed) is not bool or type(touched) is not bool:
+            return None
+        if type(value) is float:
+            pass
+        elif type(value) is int and -_SMALL_INT < value < _SMALL_INT:
+            value = float(value)
+        else:
+            return None
+        if not 0.0 <= value <= 1.0:
+            return None
+        # (-0.0 == 0.0 would find the +0.0 button: keep the sign the checked path keeps)
+        button = cache.get((pressed, touched, value)) if value or value.hex()[0] != "-" else None
+        buttons.append(button if button is not None else Button(pressed, touched, value))
+    for a in axes_raw:
+        if not -1.0 - 1e-6 <= a <= 1.0 + 1e-6:
+            return None
+    pose = _fast_pose_lists(h.get("pose"))
+    if pose is None or not _fast_pose_values(*pose):
+        return None
+    lists = [pose[0], pose[1]]
+    trp = h.get("targetRayPose")
+    if trp is not None:
+        ray = _fast_pose_lists(trp)
+        if ray is None or not _fast_pose_values(*ray):
+            return None
+        lists += [ray[0], ray[1]]
+    return hid, handedness, tuple(profiles), tuple(buttons), axes_raw, lists
+
+
+def _fast_handle_frame(obj: Any) -> HandleFrame | None:
+    root = _fast_root(obj)
+    if root is None:
+        return None
+    timestamp, seq, data = root
+    parts = []
+    pos_rows: list[list[Any]] = []
+    quat_rows: list[list[Any]] = []
+    for item in data:
+        got = _fast_handle(item)
+        if got is None:
+            return None
+        parts.append(got)
+        pos_rows.extend(got[5][0::2])
+        quat_rows.extend(got[5][1::2])
+    if len(parts) == 2 and parts[0][1] == parts[1][1]:
+        return None
+    if not parts:
+        return HandleFrame(timestamp, (), seq)
+    quats = _fast_quats(quat_rows)
+    if quats is None:
+        return None
+    positions = np.array(pos_rows, dtype=np.float64)
+    handles = []
+    k = 0
+    for hid, handedness, profiles, buttons, axes_raw, lists in parts:
+        pose = Pose(positions[k], quats[k])
+        ray = None
+        if len(lists) == 4:
+            ray = Pose(positions[k + 1], quats[k + 1])
+        k += len(lists) // 2
+        axes = np.array(axes_raw, dtype=np.float64)
+        handles.append(Handle(hid, handedness, profiles, buttons, axes, pose, ray))
+    return HandleFrame(timestamp, tuple(handles), seq)
+
+
+def _fast_hand(h: Any) -> Hand | None:
+    if type(h) is not dict:
+        return None
+    joints = h.get("joints")
+    hid = h.get("id")
+    handedness = h.get("handedness")
+    if type(joints) is not list or not 25 <= len(joints) <= 26:
+        return None
+    if not _fast_str(hid) or type(handedness) is not str or handedness not in HANDEDNESS:
+        return None
+    pose = _fast_pose_lists(h.get("pose"))
+    if pose is None:
+        return None
+    n = len(joints)
+    if set(map(type, joints)) != _DICT_TYPE:
+        return None
+    names = _OPENXR_NAMES if n == 26 else _WEBXR_NAMES
+    if [j.get("name") for j in joints] != names:
+        return None
+    pos_rows = [j.get("position") for j in joints]
+    quat_rows = [j.get("orientation") for j in joints]
+    pos_rows.append(pose[0])
+    quat_rows.append(pose[1])
+    if set(map(type, pos_rows)) != _LIST_TYPE or set(map(len, pos_rows)) != _LEN3:
+        return None
+    if set(map(type, quat_rows)) != _LIST_TYPE or set(map(len, quat_rows)) != _LEN4:
+        return None
+    if not _numbers_ok(list(chain.from_iterable(pos_rows))) or not _numbers_ok(
+        list(chain.from_iterable(quat_rows))
+    ):
+        return None
+    pos_all = np.array(pos_rows, dtype=np.float64)
+    if not (np.abs(pos_all) <= MAX_COORD_M).all():  # also rejects NaN and inf
+        return None
+    qa = np.array(quat_rows, dtype=np.float64)
+    if not (np.abs(qa) <= 2.0).all():
+        return None
+    norms = np.sqrt(np.vecdot(qa, qa))
+    if not (np.abs(norms - 1.0) <= QUAT_NORM_TOLERANCE).all():
+        return None
+    qa /= norms[:, None]
+    if n == 26:
+        pos = pos_all[:26]
+        quat = qa[:26]
+    else:
+        palm_p, palm_q = palm_from_webxr(pos_all, qa)
+        pos = np.empty((NUM_JOINTS, 3))
+        quat = np.empty((NUM_JOINTS, 4))
+        pos[0] = palm_p
+        quat[0] = palm_q
+        pos[1:] = pos_all[:25]
+        quat[1:] = qa[:25]
+    return Hand(hid, handedness, Pose(pos_all[n], qa[n]), pos, quat)
+
+
+def _fast_hand_frame(obj: Any) -> HandFrame | None:
+    root = _fast_root(obj)
+    if root is None:
+        return None
+    timestamp, seq, data = root
+    hands = []
+    for item in data:
+        hand = _fast_hand(item)
+        if hand is None:
+            return None
+        hands.append(hand)
+    if len(hands) == 2 and hands[0].handedness == hands[1].handedness:
+        return None
     return HandFrame(timestamp, tuple(hands), seq)
 
 
