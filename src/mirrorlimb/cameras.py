@@ -151,6 +151,9 @@ class CameraRig:
 
         # schedule (control thread only)
         self._next_slot_ns: int | None = None
+        self._grid_start_ns = 0
+        self._slot_index = 0
+        self._slot_ns = NS_PER_S / self.rate_hz if self.rate_hz > 0 else 0.0
         self._pending = False
         self._pending_fresh = False  # the pending slot came due in this very offer
 
@@ -252,9 +255,11 @@ class CameraRig:
             self.slots += 1
             if nxt is None or t_ns - nxt >= self.period_ns:
                 # first offer, or offers paused for longer than a period: restart the grid
-                self._next_slot_ns = t_ns + self.period_ns
-            else:
-                self._next_slot_ns = nxt + self.period_ns
+                self._grid_start_ns = t_ns
+                self._slot_index = 0
+            self._slot_index += 1
+            # on the exact grid (no accumulated rounding): slot i at start + i / rate
+            self._next_slot_ns = self._grid_start_ns + round(self._slot_index * self._slot_ns)
         elif not self._pending:
             return False
         fresh = self._pending_fresh
