@@ -25,7 +25,7 @@ import math
 import tempfile
 import time
 import tomllib
-from collections.abc import Iterator
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -103,10 +103,27 @@ def read_metadata(path: str | Path) -> dict[str, str]:
     return reader.metadata
 
 
-def _messages(path: Path, topic: str) -> Iterator[tuple[int, dict[str, Any]]]:
-    reader = EpisodeReader(path)
-    for _, t_ns, data in reader.messages({topic}):
-        yield t_ns, json.loads(data)
+class _TwoTopics:
+    """Two topics of one episode read in a single pass over the file.
+
+    :meth:`next` returns the next message of one topic (``(log_time_ns, message)``, or None at
+    the end); messages of the other topic read on the way wait in a queue. Parsing the file
+    once instead of once per topic halves the reading cost of a replay.
+    """
+
+    def __init__(self, path: Path, topics: tuple[str, str]) -> None:
+        self._it = EpisodeReader(path).messages(set(topics))
+        self._queues: dict[str, deque[tuple[int, bytes]]] = {t: deque() for t in topics}
+
+    def next(self, topic: str) -> tuple[int, dict[str, Any]] | None:
+        queue = self._queues[topic]
+        while not queue:
+            got = next(self._it, None)
+            if got is None:
+                return None
+            self._queues[got[0]].append((got[1], got[2]))
+        t_ns, data = queue.popleft()
+        return t_ns, json.loads(data)
 
 
 def _raw_payload(msg: dict[str, Any]) -> bytes | str:
@@ -157,16 +174,17 @@ def replay(
         recorder.start(metadata={"initial_state": pipeline.initial_state()})
         pipeline.recorder = recorder
 
-    raws = _messages(src, "/input/raw")
+    topics = _TwoTopics(src, ("/command/joints", "/input/raw"))
     max_bytes = cfg.server.max_message_bytes
     t_first: int | None = None
     t_last = 0
     wall0 = time.perf_counter()
     try:
-        for t_ns, cmd in _messages(src, "/command/joints"):
+        while (tick := topics.next("/command/joints")) is not None:
+            t_ns, cmd = tick
             target = int(cmd.get("ingest_count", 0)) - base
             while hub.ingest_count < target:
-                nxt = next(raws, None)
+                nxt = topics.next("/input/raw")
                 if nxt is None:
                     break
                 recv_ns, raw = nxt
@@ -217,7 +235,10 @@ def _compare(
     tol: float,
     max_reported: int,
 ) -> None:
-    recorded = np.array([np.nan if v is None else v for v in cmd["position"]], dtype=np.float64)
+    position = cmd["position"]
+    if None in position:
+        position = [np.nan if v is None else v for v in position]
+    recorded = np.array(position, dtype=np.float64)
     if recorded.shape != q.shape:
         raise RecordingError(
             f"tick {result.ticks}: recorded command has {recorded.size} joints, "
