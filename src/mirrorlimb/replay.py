@@ -26,6 +26,7 @@ import tempfile
 import time
 import tomllib
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,7 +35,7 @@ import numpy as np
 
 from mirrorlimb import __version__, config
 from mirrorlimb.errors import RecordingError
-from mirrorlimb.pipeline import Pipeline
+from mirrorlimb.pipeline import Pipeline, TickInfo
 from mirrorlimb.record import EpisodeReader, Recorder, _open_reader
 from mirrorlimb.robots import load_robot
 from mirrorlimb.transport.streams import InputHub
@@ -139,8 +140,13 @@ def replay(
     check: bool = False,
     tolerance_rad: float = DEFAULT_TOLERANCE_RAD,
     max_reported: int = 10,
+    on_tick: Callable[[TickInfo], None] | None = None,
 ) -> ReplayResult:
-    """Re-run ``path``'s input through the pipeline; compare commands when ``check``."""
+    """Re-run ``path``'s input through the pipeline; compare commands when ``check``.
+
+    ``on_tick`` (benchmarks, tests) sees each tick's :class:`~mirrorlimb.pipeline.TickInfo`
+    right after the tick (the pipeline reuses it: read, do not keep).
+    """
     src = Path(path)
     meta = read_metadata(src)
     try:
@@ -203,7 +209,9 @@ def replay(
                 result.starved_ticks += 1
             for arm, on in (cmd.get("engage") or {}).items():
                 pipeline.request_engage(arm, bool(on))
-            pipeline.tick(t_ns)
+            info = pipeline.tick(t_ns)
+            if on_tick is not None:
+                on_tick(info)
             if t_first is None:
                 t_first = t_ns
             t_last = t_ns
