@@ -30,8 +30,10 @@ both wrapped):
   IK stage over the ticks that solved.
 - ``control_thread_per_tick_ms``: the tick's CPU time, its wait on the OS run queue (preempted
   or not yet scheduled; ``/proc/.../schedstat``) and the rest of its wall time (blocked: the GIL
-  or a lock). ``tick_excl_physics_uncontended_ms`` / ``tick_uncontended_ms``: the ticks with
-  less than 20 us of either, i.e. what the code costs on a core of its own.
+  or a lock). ``tick_excl_physics_uncontended_ms``, ``tick_uncontended_ms``,
+  ``stage_uncontended_ms``: the working ticks (IK solved on fresh input) with less than 20 us
+  of either, i.e. what the code costs on a core of its own (biased a little low: long ticks
+  are preempted more often).
 - ``input_to_command_ms``: receive time of the newest fresh sample that drove the tick ->
   the moment the actuator targets were set (``sim.set_command``): the pipeline's own figure
   plus the tick's start lateness plus the stages before the command (teleop, gate, IK,
@@ -319,8 +321,13 @@ async def _window(d: Any, probe: Probe, duration_s: float) -> dict[str, Any]:
     wall = wall1 - wall0
     stages = {s: _ms(v) for s, v in probe.stage_ns.items()}
     excl = np.sum([np.asarray(v) for s, v in probe.stage_ns.items() if s != "physics"], axis=0)
-    # ticks the OS did not preempt (< 20 us on the run queue) and the GIL did not hold up
-    quiet = (np.asarray(probe.rq_wait_ns) < 20_000) & (np.asarray(probe.blocked_ns) < 20_000)
+    # working ticks (IK solved: fresh input) that the OS did not preempt (< 20 us on the run
+    # queue) and the GIL did not hold up
+    quiet = (
+        (np.asarray(probe.rq_wait_ns) < 20_000)
+        & (np.asarray(probe.blocked_ns) < 20_000)
+        & (np.asarray(probe.stage_ns["ik"]) > 0)
+    )
     phys_p99_ms = stages["physics"].get("p99", 0.0)
     return {
         "duration_s": round(wall, 2),
@@ -333,6 +340,10 @@ async def _window(d: Any, probe: Probe, duration_s: float) -> dict[str, Any]:
         "tick_excl_physics_ms": _ms(excl),
         "tick_excl_physics_uncontended_ms": _ms(excl[quiet] if excl.size else excl),
         "tick_uncontended_ms": _ms(np.asarray(probe.tick_ns)[quiet]),
+        "stage_uncontended_ms": {
+            name: {k: x for k, x in _ms(np.asarray(ns)[quiet]).items() if k in ("p50", "p99")}
+            for name, ns in probe.stage_ns.items()
+        },
         "stage_ms": stages,
         "ik_when_solved_ms": _ms(probe.ik_solve_ns),
         "control_thread_per_tick_ms": {
@@ -483,6 +494,8 @@ def _summary(phases: dict[str, Any]) -> dict[str, Any]:
         "tick_p99_ms": worst(("tick_ms", "p99")),
         "tick_excl_physics_p99_ms": worst(("tick_excl_physics_ms", "p99")),
         "tick_excl_physics_uncontended_p99_ms": worst(("tick_excl_physics_uncontended_ms", "p99")),
+        "tick_cpu_p50_ms": worst(("control_thread_per_tick_ms", "cpu", "p50")),
+        "tick_cpu_p99_ms": worst(("control_thread_per_tick_ms", "cpu", "p99")),
         "physics_p99_ms": worst(("stage_ms", "physics", "p99")),
         "input_to_command_p50_ms": worst(("input_to_command_ms", "p50")),
         "input_to_command_p99_ms": worst(("input_to_command_ms", "p99")),
@@ -513,7 +526,9 @@ def _summary(phases: dict[str, Any]) -> dict[str, Any]:
             "record_stage_p50_ms": on["stage_ms"]["record"].get("p50"),
             "record_stage_p99_ms": on["stage_ms"]["record"].get("p99"),
             "tick_p50_ms_delta": round(on["tick_ms"]["p50"] - off["tick_ms"]["p50"], 3),
-            "recorder_thread_cpu_percent": on["cpu_percent"]["by_thread"].get("mirrorlimb", 0.0),
+            "recorder_thread_cpu_percent": on["cpu_percent"]["by_thread"].get(
+                "mirrorlimb-recorder", 0.0
+            ),
             "process_cpu_percent_delta": round(
                 on["cpu_percent"]["process"] - off["cpu_percent"]["process"], 1
             ),
