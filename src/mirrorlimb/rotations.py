@@ -61,17 +61,17 @@ def xyzw_from_matrix(R: NDArray[np.floating]) -> F64:
         if math.isfinite(tr):
             k = max(range(4), key=(tr, r00, r11, r22).__getitem__)  # first largest, as argmax
             if k == 0:
-                s = math.sqrt(max(1.0 + tr, 1e-300)) * 2.0
-                q4 = [(r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s, 0.25 * s]
+                sc = math.sqrt(max(1.0 + tr, 1e-300)) * 2.0
+                q4 = [(r21 - r12) / sc, (r02 - r20) / sc, (r10 - r01) / sc, 0.25 * sc]
             elif k == 1:
-                s = math.sqrt(max(1.0 + r00 - r11 - r22, 1e-300)) * 2.0
-                q4 = [0.25 * s, (r01 + r10) / s, (r02 + r20) / s, (r21 - r12) / s]
+                sc = math.sqrt(max(1.0 + r00 - r11 - r22, 1e-300)) * 2.0
+                q4 = [0.25 * sc, (r01 + r10) / sc, (r02 + r20) / sc, (r21 - r12) / sc]
             elif k == 2:
-                s = math.sqrt(max(1.0 + r11 - r00 - r22, 1e-300)) * 2.0
-                q4 = [(r01 + r10) / s, 0.25 * s, (r12 + r21) / s, (r02 - r20) / s]
+                sc = math.sqrt(max(1.0 + r11 - r00 - r22, 1e-300)) * 2.0
+                q4 = [(r01 + r10) / sc, 0.25 * sc, (r12 + r21) / sc, (r02 - r20) / sc]
             else:
-                s = math.sqrt(max(1.0 + r22 - r00 - r11, 1e-300)) * 2.0
-                q4 = [(r02 + r20) / s, (r12 + r21) / s, 0.25 * s, (r10 - r01) / s]
+                sc = math.sqrt(max(1.0 + r22 - r00 - r11, 1e-300)) * 2.0
+                q4 = [(r02 + r20) / sc, (r12 + r21) / sc, 0.25 * sc, (r10 - r01) / sc]
             return normalize_xyzw(np.array(q4))
     m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
     tr = m00 + m11 + m22
