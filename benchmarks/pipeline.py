@@ -35,11 +35,11 @@ both wrapped):
   of either, i.e. what the code costs on a core of its own (biased a little low: long ticks
   are preempted more often).
 - ``input_to_command_ms``: receive time of the newest fresh sample that drove the tick ->
-  the moment the actuator targets were set (``sim.set_command``): the pipeline's own figure
-  plus the tick's start lateness plus the stages before the command (teleop, gate, IK,
-  retarget). ``input_to_command_pipeline_ms`` is the pipeline's own figure (receive -> the
+  the moment the actuator targets were set (``sim.set_command``, wrapped to read the monotonic
+  clock). ``input_to_command_pipeline_ms`` is the pipeline's own figure (receive -> the
   tick's nominal grid time, what ``/metrics`` records; negative when the sample arrived after
-  the grid time but before the late tick started).
+  the grid time but before the late tick took its input snapshot); ``grid_to_command_ms``:
+  the tick's grid time -> the command (start lateness + the stages before the command).
 - ``real_time_factor``: simulated seconds / wall seconds over the window (capped at 1 by the
   loop, which skips ticks rather than catching up: ``overruns``); ``physics_headroom``: tick
   period / physics stage p99.
@@ -175,6 +175,7 @@ class Probe:
         self.stage_ns: dict[str, list[int]] = {s: [] for s in STAGES}
         self.i2c_pipeline_ns: list[int] = []
         self.i2c_applied_ns: list[int] = []
+        self.grid_to_command_ns: list[int] = []
         self.lateness_ns: list[int] = []
         self.ik_solve_ns: list[int] = []
         self.cpu_ns: list[int] = []
@@ -187,6 +188,7 @@ class Probe:
         self._profiling = False
         self._fd = -1
         self._last = (0, 0, 0)  # wall, cpu, run-queue wait of the last tick (ns)
+        self._applied_ns = 0  # when the last tick set the actuator targets (monotonic ns)
         inner_tick = d.pipeline.tick
         inner_hook: Callable[[Any], None] | None = d.control._after_tick
 
@@ -214,8 +216,15 @@ class Probe:
             if self.active:
                 self._collect(info)
 
+        inner_set_command = d.pipeline.sim.set_command
+
+        def set_command(q_cmd_rad: Any) -> None:
+            inner_set_command(q_cmd_rad)
+            self._applied_ns = time.monotonic_ns()  # the receive times' clock
+
         d.pipeline.tick = tick
         d.control._after_tick = hook
+        d.pipeline.sim.set_command = set_command
 
     def _rq_wait_ns(self) -> int:
         if self._fd <= 0:
@@ -242,12 +251,14 @@ class Probe:
         i2c = info.input_to_command_ns
         if i2c is not None:
             self.i2c_pipeline_ns.append(i2c)
-            before_cmd = st["teleop"] + st["gate"] + st["ik"] + st["retarget"]
-            self.i2c_applied_ns.append(i2c + late + before_cmd)
+            recv_ns = info.t_ns - i2c
+            self.i2c_applied_ns.append(self._applied_ns - recv_ns)
+            self.grid_to_command_ns.append(self._applied_ns - info.t_ns)
 
     def reset(self) -> None:
         for lst in (
-            self.tick_ns, self.i2c_pipeline_ns, self.i2c_applied_ns, self.lateness_ns,
+            self.tick_ns, self.i2c_pipeline_ns, self.i2c_applied_ns, self.grid_to_command_ns,
+            self.lateness_ns,
             self.ik_solve_ns, self.cpu_ns, self.rq_wait_ns, self.blocked_ns,
             *self.stage_ns.values(),
         ):  # fmt: skip
@@ -354,6 +365,7 @@ async def _window(d: Any, probe: Probe, duration_s: float) -> dict[str, Any]:
         "tick_start_lateness_ms": _ms(probe.lateness_ns),
         "input_to_command_ms": _ms(probe.i2c_applied_ns),
         "input_to_command_pipeline_ms": _ms(probe.i2c_pipeline_ns),
+        "grid_to_command_ms": _ms(probe.grid_to_command_ns),
         "real_time_factor": round((sim1 - sim0) / wall, 4),
         "physics_headroom": round(1e3 / RATE_HZ / phys_p99_ms, 1) if phys_p99_ms else None,
         "loop_lag_ms": _ms(np.asarray(lag_s) * 1e9),
