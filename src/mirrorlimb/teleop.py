@@ -31,19 +31,13 @@ Tracking lost or stale input -> hold (``target`` stays where it was; nothing dri
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from mirrorlimb.config import TeleopConfig
-from mirrorlimb.rotations import (
-    F64,
-    conjugate_xyzw,
-    multiply_xyzw,
-    normalize_xyzw,
-    rotvec_from_xyzw,
-    xyzw_from_rotvec,
-)
+from mirrorlimb.rotations import F64
 from mirrorlimb.schema import Hand, Handle
 
 THUMB_TIP = 5
@@ -107,6 +101,66 @@ def _axis(h: Handle, index: int) -> float:
     return float(h.axes[index]) if index < h.axes.size else 0.0
 
 
+# Scalar quaternion helpers (xyzw tuples) for one pose per tick: the same arithmetic, operation
+# for operation, as the single-quaternion paths of mirrorlimb.rotations (so results are
+# bit-identical), without a numpy array per intermediate.
+_Q = tuple[float, float, float, float]
+
+
+def _mul(a: _Q, b: _Q) -> _Q:
+    """Hamilton product ``a * b`` (``rotations.multiply_xyzw``)."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return (
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+        aw * bw - ax * bx - ay * by - az * bz,
+    )
+
+
+def _conj(q: _Q) -> _Q:
+    """Inverse of a unit quaternion (``rotations.conjugate_xyzw``: x * -1.0, ...)."""
+    return (q[0] * -1.0, q[1] * -1.0, q[2] * -1.0, q[3])
+
+
+def _normalized(q: _Q) -> _Q:
+    """Unit quaternion with w >= 0 (``rotations.normalize_xyzw``)."""
+    x, y, z, w = q
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    if w < 0.0:
+        n = -n
+    return (x / n, y / n, z / n, w / n)
+
+
+def _from_rotvec(x: float, y: float, z: float) -> _Q:
+    """Quaternion of a rotation vector, rad (``rotations.xyzw_from_rotvec``)."""
+    ang = math.sqrt(x * x + y * y + z * z)
+    k = math.sin(0.5 * ang) / ang if ang > 1e-12 else 0.5
+    return (x * k, y * k, z * k, math.cos(0.5 * ang))
+
+
+def _rotvec(q: _Q) -> tuple[float, float, float]:
+    """Rotation vector of a quaternion, normalised first (``rotations.rotvec_from_xyzw``)."""
+    x, y, z, w = _normalized(q)
+    sn = math.sqrt(x * x + y * y + z * z)
+    k = 2.0 * math.atan2(sn, w) / sn if sn > 1e-12 else 2.0
+    return (x * k, y * k, z * k)
+
+
+def _clip(v: float, lo: float, hi: float) -> float:
+    """``np.clip`` of one float (NaN passes through; ties keep ``v``)."""
+    if v != v:
+        return v
+    t = v if v >= lo else lo
+    return t if t <= hi else hi
+
+
+def _quat(a: F64) -> _Q:
+    x, y, z, w = a.tolist()
+    return (x, y, z, w)
+
+
 class ArmTeleop:
     """Operator intent for one arm (``side`` "left" or "right").
 
@@ -124,6 +178,8 @@ class ArmTeleop:
         self._lo = self._home - cfg.workspace_half_extent_m
         self._hi = self._home + cfg.workspace_half_extent_m
         self._lo[2] = max(self._lo[2], cfg.workspace_min_z_m)
+        self._lo_list: list[float] = self._lo.tolist()
+        self._hi_list: list[float] = self._hi.tolist()
         self.intent = ArmIntent()
         # engagement anchors
         self._anchor_in_pos = np.zeros(3)
@@ -216,20 +272,34 @@ class ArmTeleop:
 
     def _follow(self, in_pos: F64, in_quat: F64) -> None:
         it = self.intent
-        delta = (in_pos - self._anchor_in_pos) * self.cfg.motion_scale
-        np.clip(self._anchor_robot_pos + delta, self._lo, self._hi, out=it.target_pos_m)
-        if not np.array_equal(it.target_pos_m, self._anchor_robot_pos + delta):
+        scale = self.cfg.motion_scale
+        ip = in_pos.tolist()
+        ai = self._anchor_in_pos.tolist()
+        ar = self._anchor_robot_pos.tolist()
+        lo = self._lo_list
+        hi = self._hi_list
+        tp = it.target_pos_m
+        clipped = False
+        for i in range(3):
+            v = ar[i] + (ip[i] - ai[i]) * scale
+            c = _clip(v, lo[i], hi[i])
+            if c != v:  # also NaN, as np.array_equal
+                clipped = True
+            tp[i] = c
+        if clipped:
             self.clipped += 1
         if self.cfg.position_only:
             it.target_quat_xyzw[:] = self._anchor_robot_quat
         else:
             # world-frame rotation of the input since engage, applied to the anchored wrist,
             # then the wrist-local fine-tune
-            r_delta = multiply_xyzw(in_quat, conjugate_xyzw(self._anchor_in_quat))
-            q = multiply_xyzw(r_delta, self._anchor_robot_quat)
-            if np.any(self._finetune_rad):
-                q = multiply_xyzw(q, xyzw_from_rotvec(self._finetune_rad))
-            it.target_quat_xyzw[:] = normalize_xyzw(q)
+            r_delta = _mul(_quat(in_quat), _conj(_quat(self._anchor_in_quat)))
+            q = _mul(r_delta, _quat(self._anchor_robot_quat))
+            fx, fy, fz = self._finetune_rad.tolist()
+            if fx or fy or fz:
+                q = _mul(q, _from_rotvec(fx, fy, fz))
+            tq = it.target_quat_xyzw
+            tq[0], tq[1], tq[2], tq[3] = _normalized(q)
         it.has_target = True
 
     def _step_handle(
@@ -247,13 +317,13 @@ class ArmTeleop:
         if not squeeze:
             self._squeeze_blocked = False
         squeeze = squeeze and not self._squeeze_blocked
-        buttons = tuple(b.pressed or b.value >= cfg.engage_threshold for b in h.buttons)
+        thr = cfg.engage_threshold
+        buttons = tuple([b.pressed or b.value >= thr for b in h.buttons])
         prev = self._prev_buttons
         self._prev_buttons = buttons
-        edges = tuple(now and not (i < len(prev) and prev[i]) for i, now in enumerate(buttons))
 
         def edge(i: int) -> bool:
-            return i < len(edges) and edges[i]
+            return i < len(buttons) and buttons[i] and not (i < len(prev) and prev[i])
 
         pos, quat = h.pose.position, h.pose.orientation_xyzw
         if squeeze and not it.engaged:
@@ -266,7 +336,7 @@ class ArmTeleop:
             self._finetune(h)
             if edge(cfg.reset_button):
                 self.reset_finetune()
-            it.closure = float(np.clip(_value(h, cfg.closure_button), 0.0, 1.0))
+            it.closure = _clip(float(_value(h, cfg.closure_button)), 0.0, 1.0)
             self._follow(pos, quat)
         else:
             trigger = _value(h, cfg.closure_button) >= cfg.engage_threshold
@@ -279,9 +349,9 @@ class ArmTeleop:
                     edge(cfg.roll_minus_button),
                     stick and not trigger,
                 )
-        rel = multiply_xyzw(quat, conjugate_xyzw(self._anchor_in_quat))
-        it.theta[:3] = rotvec_from_xyzw(rel)
-        it.theta[3] = _value(h, cfg.closure_button)
+        th = it.theta
+        th[0], th[1], th[2] = _rotvec(_mul(_quat(quat), _conj(_quat(self._anchor_in_quat))))
+        th[3] = _value(h, cfg.closure_button)
 
     def _finetune(self, h: Handle) -> None:
         cfg = self.cfg
@@ -289,17 +359,18 @@ class ArmTeleop:
         sx, sy = _axis(h, AXIS_STICK_X), _axis(h, AXIS_STICK_Y)
         dz = cfg.stick_deadzone
         # stick right -> yaw right (negative about +Z); stick forward (y < 0) -> pitch down
+        fx, fy, fz = self._finetune_rad.tolist()
         if abs(sx) > dz:
-            self._finetune_rad[2] -= step * (sx - np.sign(sx) * dz) / (1.0 - dz)
+            fz -= step * (sx - math.copysign(1.0, sx) * dz) / (1.0 - dz)
         if abs(sy) > dz:
-            self._finetune_rad[1] -= step * (sy - np.sign(sy) * dz) / (1.0 - dz)
+            fy -= step * (sy - math.copysign(1.0, sy) * dz) / (1.0 - dz)
         if _pressed(h, cfg.roll_plus_button, cfg.engage_threshold):
-            self._finetune_rad[0] += step
+            fx += step
         if _pressed(h, cfg.roll_minus_button, cfg.engage_threshold):
-            self._finetune_rad[0] -= step
-        np.clip(
-            self._finetune_rad, -cfg.finetune_max_rad, cfg.finetune_max_rad, out=self._finetune_rad
-        )
+            fx -= step
+        lim = cfg.finetune_max_rad
+        ft = self._finetune_rad
+        ft[0], ft[1], ft[2] = _clip(fx, -lim, lim), _clip(fy, -lim, lim), _clip(fz, -lim, lim)
 
     def _record_buttons(
         self, t_ns: int, start_edge: bool, stop_edge: bool, discard_held: bool
@@ -327,7 +398,9 @@ class ArmTeleop:
         it = self.intent
         it.fresh = fresh
         tips = hand.joint_positions
-        pinch = float(np.linalg.norm(tips[THUMB_TIP] - tips[LITTLE_TIP])) < cfg.gesture_pinch_m
+        d = tips[THUMB_TIP] - tips[LITTLE_TIP]
+        # sqrt of the dot product: exactly what np.linalg.norm computes for a vector
+        pinch = math.sqrt(float(d.dot(d))) < cfg.gesture_pinch_m
         if pinch:
             if self._pinch_since_ns is None:
                 self._pinch_since_ns = t_ns
@@ -354,6 +427,6 @@ class ArmTeleop:
             self._follow(pos, quat)
             it.hand_joints_m = hand.joint_positions
             it.hand_quats_xyzw = hand.joint_orientations_xyzw
-        rel = multiply_xyzw(quat, conjugate_xyzw(self._anchor_in_quat))
-        it.theta[:3] = rotvec_from_xyzw(rel)
-        it.theta[3] = 0.0
+        th = it.theta
+        th[0], th[1], th[2] = _rotvec(_mul(_quat(quat), _conj(_quat(self._anchor_in_quat))))
+        th[3] = 0.0
