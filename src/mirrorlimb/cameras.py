@@ -2,8 +2,8 @@
 
 The control thread calls :meth:`CameraRig.offer` once per tick with the simulation's MjData. The
 call is cheap: unless a frame is due (``record.camera_rate_hz``) it returns at once; when one is
-due and the camera thread is idle it copies the positions needed to draw the scene (``qpos``,
-mocap poses, time; a few hundred bytes) into a preallocated buffer and wakes the thread. The
+due and the camera thread is idle it copies the positions needed to draw the scene (``qpos``
+and mocap poses; a few hundred bytes) into a preallocated buffer and wakes the thread. The
 camera thread owns its own ``MjData`` and ``mujoco.Renderer`` (the control thread never touches
 OpenGL), computes the kinematics, renders every camera, JPEG-encodes each image and hands it to
 the sink (``Recorder.write_image``) with the log time of the offer whose state it shows.
@@ -21,7 +21,9 @@ offers then count their slots as ``dropped_disabled`` and nothing else happens.
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 import threading
 import time
 from collections import deque
@@ -66,6 +68,23 @@ def default_renderer(model: mujoco.MjModel, height: int, width: int) -> Renderer
     _ensure_headless_gl()
     r: RendererLike = mujoco.Renderer(model, height=height, width=width)
     return r
+
+
+#: Nice value of the camera thread (Linux: per thread). The software rasteriser's worker
+#: threads, created with the renderer on this thread, inherit it, so the control thread wins
+#: the CPU whenever it is runnable.
+CAMERA_THREAD_NICE: Final = 10
+
+
+def _lower_thread_priority() -> None:
+    """Lower the calling thread's CPU priority to :data:`CAMERA_THREAD_NICE` (best effort)."""
+    try:
+        tid = threading.get_native_id()
+        now = os.getpriority(os.PRIO_PROCESS, tid)
+        if now < CAMERA_THREAD_NICE:
+            os.setpriority(os.PRIO_PROCESS, tid, CAMERA_THREAD_NICE)
+    except (AttributeError, OSError) as exc:  # not Linux, or not permitted: render anyway
+        log.debug("cameras: cannot lower the thread priority: %s", exc)
 
 
 def _percentiles_ms(values_ns: Sequence[int]) -> dict[str, float]:
@@ -140,10 +159,17 @@ class CameraRig:
         self._qpos = np.zeros(model.nq)
         self._mocap_pos = np.zeros((model.nmocap, 3))
         self._mocap_quat = np.zeros((model.nmocap, 4))
-        self._sim_time_s = 0.0
+        self._nmocap = int(model.nmocap)
+        self._src: mujoco.MjData | None = None  # the MjData the views below belong to
+        self._src_qpos = self._qpos
+        self._src_mocap_pos = self._mocap_pos
+        self._src_mocap_quat = self._mocap_quat
         self._job_t_ns = 0
         self._busy = False  # set by the control thread, cleared by the camera thread
-        self._wake = threading.Event()
+        # A bare lock as a binary semaphore: held while the camera thread has nothing to do;
+        # releasing it hands a frame set over (a third of the cost of Event.set()).
+        self._go = threading.Lock()
+        self._go.acquire()
         self._ready = threading.Event()
         self._stop = False
         self._thread: threading.Thread | None = None
@@ -206,7 +232,8 @@ class CameraRig:
         self._closed = True
         self.enabled = False
         self._stop = True
-        self._wake.set()
+        with contextlib.suppress(RuntimeError):  # already released: the thread is awake
+            self._go.release()
         t = self._thread
         if t is not None and t.is_alive() and t is not threading.current_thread():
             t.join(timeout_s)
@@ -270,23 +297,40 @@ class CameraRig:
             return False
         if self._busy or not self._ready.is_set():
             return False
-        np.copyto(self._qpos, data.qpos)
-        if self.model.nmocap:
-            np.copyto(self._mocap_pos, data.mocap_pos)
-            np.copyto(self._mocap_quat, data.mocap_quat)
-        self._sim_time_s = float(data.time)
+        if data is not self._src:
+            self._bind(data)
+        np.copyto(self._qpos, self._src_qpos)
+        if self._nmocap:
+            np.copyto(self._mocap_pos, self._src_mocap_pos)
+            np.copyto(self._mocap_quat, self._src_mocap_quat)
         self._job_t_ns = t_ns
         self._pending = False
         if not fresh:
             self.late += 1
         self.handed_over += 1
         self._busy = True
-        self._wake.set()
+        try:
+            self._go.release()
+        except RuntimeError:  # close() released it concurrently; the thread is stopping
+            return False
         return True
+
+    def _bind(self, data: mujoco.MjData) -> None:
+        """Keep views of ``data``'s arrays: a binding's attribute access costs ~1 us warm and
+        tens of us with cold caches, a view copy a fraction of that."""
+        qpos, mocap_pos, mocap_quat = data.qpos, data.mocap_pos, data.mocap_quat
+        if qpos.shape != self._qpos.shape or mocap_pos.shape != self._mocap_pos.shape:
+            raise ValueError(
+                f"MjData with nq={qpos.shape[0]}, nmocap={mocap_pos.shape[0]}: this rig's model "
+                f"has nq={self._qpos.shape[0]}, nmocap={self._nmocap}"
+            )
+        self._src_qpos, self._src_mocap_pos, self._src_mocap_quat = qpos, mocap_pos, mocap_quat
+        self._src = data
 
     # -- camera thread --------------------------------------------------------------------------
 
     def _run(self) -> None:
+        _lower_thread_priority()
         try:
             renderer = self._factory(self.model, self.height_px, self.width_px)
         except Exception as exc:
@@ -305,9 +349,8 @@ class CameraRig:
             views.append(cam)
         self._ready.set()
         try:
-            while True:
-                self._wake.wait()
-                self._wake.clear()
+            while not self._stop:
+                self._go.acquire()
                 if self._stop:
                     break
                 if self._busy:
@@ -332,7 +375,6 @@ class CameraRig:
         if m.nmocap:
             data.mocap_pos[:] = self._mocap_pos
             data.mocap_quat[:] = self._mocap_quat
-        data.time = self._sim_time_s
         t_ns = self._job_t_ns
         # Only what drawing needs: body/geom poses, subtree centres (tracking cameras), camera
         # and light poses; no collision or dynamics.
