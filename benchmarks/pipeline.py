@@ -62,6 +62,7 @@ import os
 import platform
 import pstats
 import re
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -548,6 +549,24 @@ def _summary(phases: dict[str, Any]) -> dict[str, Any]:
     return {"worst": w, "targets": TARGETS, "met": met, "recording_overhead": overhead}
 
 
+def _commit() -> str | None:
+    """The checkout's commit (``+dirty`` when src/ has changes), if this runs from git."""
+    here = Path(__file__).resolve().parent
+    try:
+        head = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=here, capture_output=True, text=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--", "../src"],
+            cwd=here,
+            capture_output=True,
+            text=True,
+        ).stdout.strip()
+    except OSError:
+        return None
+    return (head + ("+dirty" if dirty else "")) or None
+
+
 async def main_async(quick: bool, robot_name: str, profile: bool = False) -> dict[str, Any]:
     from mirrorlimb.robots import load_robot
 
@@ -558,15 +577,19 @@ async def main_async(quick: bool, robot_name: str, profile: bool = False) -> dic
     robot = load_robot(robot_name)
     load_s = time.perf_counter() - t0
     phases: dict[str, Any] = {}
-    for mode in ("handle", "hand"):
-        phases[mode] = await run_phase(
-            mode, robot, window_s, tmp / "rec", 0.5 if quick else 1.0, profile
-        )
+    try:
+        for mode in ("handle", "hand"):
+            phases[mode] = await run_phase(
+                mode, robot, window_s, tmp / "rec", 0.5 if quick else 1.0, profile
+            )
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     return {
         "benchmark": "pipeline",
         "quick": quick,
         "profiled": profile,
         "robot": robot_name,
+        "commit": _commit(),
         "rate_hz": RATE_HZ,
         "machine": {
             "cpus": os.cpu_count(),
