@@ -152,7 +152,7 @@ def hand_theta(joint_positions_m: F64, wrist_quat_xyzw: F64, out: F64 | None = N
     p = np.asarray(joint_positions_m, dtype=np.float64)
     b1 = p[_CHAIN_B] - p[_CHAIN_A]
     b2 = p[_CHAIN_C] - p[_CHAIN_B]
-    cross = np.linalg.norm(np.cross(b1, b2), axis=1)
+    cross = np.linalg.norm(_cross_rows(b1, b2), axis=1)
     dot = np.einsum("ij,ij->i", b1, b2)
     ang = np.arctan2(cross, dot)
     degenerate = (np.einsum("ij,ij->i", b1, b1) == 0.0) | (np.einsum("ij,ij->i", b2, b2) == 0.0)
@@ -160,6 +160,21 @@ def hand_theta(joint_positions_m: F64, wrist_quat_xyzw: F64, out: F64 | None = N
     out[:NUM_FLEXION_ANGLES] = ang
     q = np.asarray(wrist_quat_xyzw, dtype=np.float64)
     out[NUM_FLEXION_ANGLES:] = _rotvec(q)
+    return out
+
+
+def _cross_rows(a: F64, b: F64) -> F64:
+    """Row-wise cross product of (n, 3) arrays: the same products and differences as
+    ``np.cross`` (bit-identical), without its generic-axis overhead."""
+    out = np.empty(a.shape)
+    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
+    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
+    np.multiply(a1, b2, out=out[:, 0])
+    out[:, 0] -= a2 * b1
+    np.multiply(a2, b0, out=out[:, 1])
+    out[:, 1] -= a0 * b2
+    np.multiply(a0, b1, out=out[:, 2])
+    out[:, 2] -= a1 * b0
     return out
 
 
