@@ -22,21 +22,25 @@ from __future__ import annotations
 import base64
 import json
 import math
+import struct
 import tempfile
 import time
 import tomllib
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from mcap.opcode import Opcode
+from mcap.records import Channel, Chunk, Footer, Message
+from mcap.stream_reader import StreamReader, get_chunk_data_stream
 
 from mirrorlimb import __version__, config
 from mirrorlimb.errors import RecordingError
 from mirrorlimb.pipeline import Pipeline, TickInfo
-from mirrorlimb.record import EpisodeReader, Recorder, _open_reader
+from mirrorlimb.record import Recorder, _open_reader
 from mirrorlimb.robots import load_robot
 from mirrorlimb.transport.streams import InputHub
 from mirrorlimb.transport.udp import UdpHandReceiver
@@ -104,6 +108,68 @@ def read_metadata(path: str | Path) -> dict[str, str]:
     return reader.metadata
 
 
+_U8_U64 = struct.Struct("<BQ")
+_CHANNEL_HEAD = struct.Struct("<HHI")  # id, schema id, topic length
+_MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+
+
+def _episode_messages(path: Path, topics: set[str]) -> Iterator[tuple[str, int, bytes]]:
+    """``(topic, log_time_ns, data)`` of ``topics`` in file order, stopping quietly at a torn
+    tail: what ``EpisodeReader.messages`` yields, with the records inside each chunk parsed
+    by ``struct`` in one pass instead of one stream read per field (most of a replay's
+    reading time). Decompression and the chunk CRC check are mcap's own."""
+    channels: dict[int, str] = {}
+    with open(path, "rb") as f:
+        records = StreamReader(f, emit_chunks=True, record_size_limit=1 << 31).records
+        while True:
+            try:
+                record = next(records)
+                if isinstance(record, Chunk):
+                    stream, size = get_chunk_data_stream(record, validate_crc=True)
+                    inner = _chunk_messages(stream.read(size), channels, topics)
+                else:
+                    inner = []
+            except StopIteration:
+                return
+            except Exception:
+                return  # a torn tail (EndOfFile, struct.error, CRC, zstd): the rest is intact
+            if isinstance(record, Channel):
+                channels[record.id] = record.topic
+            elif isinstance(record, Message):
+                topic = channels.get(record.channel_id)
+                if topic is not None and topic in topics:
+                    yield topic, record.log_time, record.data
+            elif isinstance(record, Footer):
+                return
+            yield from inner
+
+
+def _chunk_messages(
+    data: bytes, channels: dict[int, str], topics: set[str]
+) -> list[tuple[str, int, bytes]]:
+    """The wanted messages of one decompressed chunk (its channel records update
+    ``channels``); raises ``struct.error`` / ``ValueError`` on a malformed chunk."""
+    out: list[tuple[str, int, bytes]] = []
+    pos = 0
+    end = len(data)
+    while pos < end:
+        opcode, length = _U8_U64.unpack_from(data, pos)
+        body = pos + 9
+        pos = body + length
+        if pos > end:
+            raise ValueError("chunk record runs past the chunk")
+        if opcode == Opcode.MESSAGE:
+            channel_id, _, log_time, _ = _MESSAGE_HEAD.unpack_from(data, body)
+            topic = channels.get(channel_id)
+            if topic is not None and topic in topics:
+                out.append((topic, log_time, data[body + _MESSAGE_HEAD.size : pos]))
+        elif opcode == Opcode.CHANNEL:
+            channel_id, _, n = _CHANNEL_HEAD.unpack_from(data, body)
+            start = body + _CHANNEL_HEAD.size
+            channels[channel_id] = data[start : start + n].decode()
+    return out
+
+
 class _TwoTopics:
     """Two topics of one episode read in a single pass over the file.
 
@@ -113,7 +179,7 @@ class _TwoTopics:
     """
 
     def __init__(self, path: Path, topics: tuple[str, str]) -> None:
-        self._it = EpisodeReader(path).messages(set(topics))
+        self._it = _episode_messages(path, set(topics))
         self._queues: dict[str, deque[tuple[int, bytes]]] = {t: deque() for t in topics}
 
     def next(self, topic: str) -> tuple[int, dict[str, Any]] | None:
