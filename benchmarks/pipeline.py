@@ -43,9 +43,14 @@ both wrapped):
 - ``real_time_factor``: simulated seconds / wall seconds over the window (capped at 1 by the
   loop, which skips ticks rather than catching up: ``overruns``); ``physics_headroom``: tick
   period / physics stage p99.
-- ``loop_lag_ms``: a probe task in the daemon's event loop sleeps 5 ms; lag = actual - 5 ms.
+- ``loop_lag_ms``: a probe task in the daemon's event loop sleeps 5 ms; lag = actual - 5 ms;
+  ``loop_lag_run_queue_ms``: the event loop thread's run-queue wait during each of those
+  sleeps (the part of the lag the OS caused).
 - ``cpu_percent``: process CPU time / wall (100 = one core), the control thread's and the
-  event loop thread's, and every thread's by name (``/proc``, 10 ms resolution).
+  event loop thread's, and every thread's by name (``/proc``, 10 ms resolution; ``asyncio``
+  is the default executor, where the web server writes its latest-frame files).
+- ``gc_pauses``: Python garbage-collector runs by generation and the longest (all threads
+  stop while one collects).
 
 ``--profile`` runs cProfile on the control thread during each phase's first window and prints
 the top functions to stderr (that window's timings then include the profiler's overhead).
@@ -56,6 +61,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import cProfile
+import gc
 import io
 import json
 import os
@@ -286,11 +292,27 @@ def _ms(values: list[int] | np.ndarray) -> dict[str, float]:
     }
 
 
-async def _loop_lag(samples: list[float], stop: asyncio.Event, period_s: float = 0.005) -> None:
-    while not stop.is_set():
-        t0 = time.perf_counter()
-        await asyncio.sleep(period_s)
-        samples.append(time.perf_counter() - t0 - period_s)
+async def _loop_lag(
+    lag_ns: list[int], rq_ns: list[int], stop: asyncio.Event, period_s: float = 0.005
+) -> None:
+    """Sleep ``period_s`` in a loop; ``lag_ns``: how late each wake-up was; ``rq_ns``: how
+    much of that the event loop thread spent on the OS run queue (preempted)."""
+    path = f"/proc/self/task/{threading.get_native_id()}/schedstat"
+    fd = os.open(path, os.O_RDONLY) if os.path.exists(path) else -1
+
+    def rq() -> int:
+        return int(os.pread(fd, 96, 0).split()[1]) if fd >= 0 else 0
+
+    period_ns = int(period_s * 1e9)
+    try:
+        while not stop.is_set():
+            t0, q0 = time.perf_counter_ns(), rq()
+            await asyncio.sleep(period_s)
+            lag_ns.append(time.perf_counter_ns() - t0 - period_ns)
+            rq_ns.append(rq() - q0)
+    finally:
+        if fd >= 0:
+            os.close(fd)
 
 
 def _gate_counts(d: Any) -> dict[str, dict[str, int]]:
@@ -308,11 +330,34 @@ def _diff_counts(
     }
 
 
+class GcWatch:
+    """Pauses of Python's garbage collector (any thread), by generation, while installed."""
+
+    def __init__(self) -> None:
+        self.pauses_ns: dict[int, list[int]] = {0: [], 1: [], 2: []}
+        self._t0 = 0
+
+    def __call__(self, phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            self._t0 = time.perf_counter_ns()
+        else:
+            self.pauses_ns[info["generation"]].append(time.perf_counter_ns() - self._t0)
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            f"gen{g}": {"n": len(v), "max_ms": round(max(v) / 1e6, 3) if v else 0.0}
+            for g, v in self.pauses_ns.items()
+        }
+
+
 async def _window(d: Any, probe: Probe, duration_s: float) -> dict[str, Any]:
     """Measure ``duration_s`` of the running daemon."""
-    lag_s: list[float] = []
+    gcw = GcWatch()
+    gc.callbacks.append(gcw)
+    lag_ns: list[int] = []
+    lag_rq_ns: list[int] = []
     stop = asyncio.Event()
-    lag_task = asyncio.create_task(_loop_lag(lag_s, stop))
+    lag_task = asyncio.create_task(_loop_lag(lag_ns, lag_rq_ns, stop))
     sim = d.pipeline.sim
     counts0 = _gate_counts(d)
     overruns0, errors0 = d.control.overruns, d.control.errors
@@ -330,6 +375,7 @@ async def _window(d: Any, probe: Probe, duration_s: float) -> dict[str, Any]:
     sim1 = sim.time_s
     stop.set()
     await lag_task
+    gc.callbacks.remove(gcw)
     wall = wall1 - wall0
     stages = {s: _ms(v) for s, v in probe.stage_ns.items()}
     excl = np.sum([np.asarray(v) for s, v in probe.stage_ns.items() if s != "physics"], axis=0)
@@ -369,7 +415,8 @@ async def _window(d: Any, probe: Probe, duration_s: float) -> dict[str, Any]:
         "grid_to_command_ms": _ms(probe.grid_to_command_ns),
         "real_time_factor": round((sim1 - sim0) / wall, 4),
         "physics_headroom": round(1e3 / RATE_HZ / phys_p99_ms, 1) if phys_p99_ms else None,
-        "loop_lag_ms": _ms(np.asarray(lag_s) * 1e9),
+        "loop_lag_ms": _ms(lag_ns),
+        "loop_lag_run_queue_ms": _ms(lag_rq_ns),
         "cpu_percent": {
             "process": round(100.0 * (proc1 - proc0) / wall, 1),
             "control_thread": round(100.0 * (ctl1 - ctl0) / wall, 1),
@@ -380,6 +427,7 @@ async def _window(d: Any, probe: Probe, duration_s: float) -> dict[str, Any]:
                 if v - threads0.get(k, 0.0) > 0
             },
         },
+        "gc_pauses": gcw.summary(),
         "gate": _diff_counts(counts0, _gate_counts(d)),
     }
 
