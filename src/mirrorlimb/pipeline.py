@@ -24,6 +24,7 @@ long the stages took (reported, never used to decide anything).
 
 from __future__ import annotations
 
+import math
 import time
 from collections import deque
 from collections.abc import Callable
@@ -85,7 +86,7 @@ class _Arm:
     seen_hand: int = 0
     wrist_pos: F64 = field(default_factory=lambda: np.zeros(3))
     wrist_quat: F64 = field(default_factory=lambda: np.array([0.0, 0.0, 0.0, 1.0]))
-    fk_q: F64 = field(default_factory=lambda: np.full(1, np.nan))
+    fk_q: list[float] = field(default_factory=list)  # arm joints of the last FK
 
 
 @dataclass
@@ -134,6 +135,8 @@ class Pipeline:
         self._q_meas = np.empty(n)
         v_max = np.minimum(robot.v_max_rad_s, cfg.control.max_joint_speed_rad_s)
         self._step_max = v_max * self.period_s
+        self._neg_step_max = -self._step_max
+        self._step_buf = np.empty(n)
         self._home_step = cfg.teleop.home_speed_rad_s * self.period_s
         self.arms: dict[str, _Arm] = {}
         for spec in robot.arms:
@@ -342,8 +345,8 @@ class Pipeline:
 
     def _wrist_fk(self, arm: _Arm) -> None:
         """The commanded wrist pose (FK of ``q_cmd``), recomputed only when the arm moved."""
-        q_arm = self.q_cmd[arm.idx]
-        if not np.array_equal(q_arm, arm.fk_q):
+        q_arm = self.q_cmd[arm.idx].tolist()
+        if q_arm != arm.fk_q:  # lists: NaN never equal, as np.array_equal
             arm.wrist_pos, arm.wrist_quat = self.ik.fk(self.q_cmd, arm.side)
             arm.fk_q = q_arm
 
@@ -406,11 +409,14 @@ class Pipeline:
 
     def _apply_command(self, info: TickInfo) -> None:
         """Velocity-limit ``q_des`` into ``q_cmd``; never let a non-finite value through."""
-        if not np.all(np.isfinite(self.q_des)):
+        # a finite sum means every value is finite; otherwise look closely
+        if not math.isfinite(float(self.q_des.sum())) and not np.all(np.isfinite(self.q_des)):
             bad = ~np.isfinite(self.q_des)
             self.q_des[bad] = self.q_cmd[bad]
             info.nonfinite_blocked += 1
-        step = np.clip(self.q_des - self.q_cmd, -self._step_max, self._step_max)
+        step = self._step_buf
+        np.subtract(self.q_des, self.q_cmd, out=step)
+        np.clip(step, self._neg_step_max, self._step_max, out=step)
         self.q_cmd += step
         np.clip(self.q_cmd, self.robot.q_lower_rad, self.robot.q_upper_rad, out=self.q_cmd)
         self.sim.set_command(self.q_cmd)
