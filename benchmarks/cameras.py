@@ -101,12 +101,14 @@ def throughput(sim: Sim, n_sets: int) -> list[dict[str, Any]]:
             t0 = time.perf_counter()
             for k in range(1, n_sets + 1):
                 _pose(sim, k)
-                rig.offer(k * rig.period_ns, sim.data)
+                rig.offer(k * 1_000_000_000, sim.data)  # always due (the grid restarts)
                 rig.wait_idle(60.0)
             wall = time.perf_counter() - t0
             s = rig.stats()
             rig.close()
             cams = s["per_camera"]
+            if sink.n != (n_sets + 1) * len(cameras):  # + the warm-up set
+                row["error"] = f"{sink.n} images for {n_sets + 1} sets"
             row.update(
                 {
                     "renderer_startup_s": round(startup_s, 3),
@@ -165,7 +167,7 @@ def _control_phase(sim: Sim, rig: CameraRig | None, duration_s: float) -> dict[s
         "tick_lateness_ms": _pct(late_ns, 1e-6),
         "offer_us": _pct(offer_ns, 1e-3, 2),
     }
-    if rig is not None:
+    if rig is not None and rig.rate_hz > 0:
         rig.wait_idle(10.0)
         s = rig.stats()
         row.update(
@@ -184,8 +186,28 @@ def _control_phase(sim: Sim, rig: CameraRig | None, duration_s: float) -> dict[s
     return row
 
 
+def offer_idle_cost(sim: Sim, n: int = 20_000) -> dict[str, float]:
+    """ns per offer() on an otherwise idle rig: no frame due, and a rate-0 rig."""
+    out = {}
+    for label, rate_hz in (("not_due_ns", 0.001), ("rate_0_ns", 0.0)):
+        rig = CameraRig(
+            sim.model, RecordConfig(camera_rate_hz=rate_hz), _Counter(), cameras=("head",)
+        )
+        data = sim.data
+        rig.start()
+        rig.offer(0, data)  # the first slot; the next is 1000 s later
+        rig.wait_idle(30.0)
+        t0 = time.perf_counter_ns()
+        for k in range(1, n + 1):
+            rig.offer(k, data)
+        out[label] = round((time.perf_counter_ns() - t0) / n, 1)
+        rig.close()
+    return out
+
+
 def control(sim: Sim, duration_s: float) -> dict[str, Any]:
-    baseline = _control_phase(sim, None, duration_s)
+    off = CameraRig(sim.model, RecordConfig(camera_rate_hz=0.0), _Counter())
+    baseline = _control_phase(sim, off, duration_s)  # cameras off: offer() returns at once
     rig = CameraRig(sim.model, RecordConfig(), _Counter())  # defaults: 15 Hz, 320x240, all
     if not rig.start():
         return {"baseline": baseline, "error": rig.stats()["error"]}
@@ -222,6 +244,7 @@ def main() -> None:
         "robot": robot.name,
         "mesh_faces": int(sim.model.nmeshface),
         "throughput": throughput(sim, n_sets),
+        "offer_idle": offer_idle_cost(sim),
         "control": control(sim, duration_s),
     }
     sim.close()
