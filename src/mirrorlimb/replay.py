@@ -310,6 +310,9 @@ def _compare(
     max_reported: int,
 ) -> None:
     position = cmd["position"]
+    if type(position) is list and position == q.tolist():  # the usual case: identical
+        result.max_abs_diff_rad = max(result.max_abs_diff_rad, 0.0)
+        return
     if None in position:
         position = [np.nan if v is None else v for v in position]
     recorded = np.array(position, dtype=np.float64)
