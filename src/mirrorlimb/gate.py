@@ -439,10 +439,7 @@ class _JointGate:
             self._dt_s = MIN_STEP_DT_S
             return "anchor"
         if self.n_theta:
-            buf = self._theta_buf
-            np.subtract(theta, self._theta_ref, out=buf)
-            _wrap_abs_inplace(buf)
-            self._f_l3v = float(buf.max())
+            self._f_l3v = _max_wrapped_diff(theta, self._theta_ref, self._theta_buf)
         else:
             self._f_l3v = 0.0
         return None
@@ -450,10 +447,7 @@ class _JointGate:
     def _theta_consistent_with_candidate(self, theta: F64) -> bool:
         if not self.n_theta:
             return True
-        buf = self._theta_buf
-        np.subtract(theta, self._theta_cand, out=buf)
-        _wrap_abs_inplace(buf)
-        return float(buf.max()) <= self.cfg.epsilon1_rad
+        return _max_wrapped_diff(theta, self._theta_cand, self._theta_buf) <= self.cfg.epsilon1_rad
 
     def _post_common(self, t_ns: int, phi: F64) -> GateDecision:
         """Layers 2 (IK output deadband) and 4 (IK jump) on ``phi``; commits on execute."""
@@ -513,6 +507,29 @@ def _wrap_abs_inplace(buf: F64) -> None:
     np.abs(buf, out=buf)
     np.mod(buf, 2.0 * math.pi, out=buf)
     np.minimum(buf, 2.0 * math.pi - buf, out=buf)
+
+
+_TWO_PI = 2.0 * math.pi
+#: Up to this many angles, :func:`_max_wrapped_diff` uses Python floats (fewer calls).
+_SCALAR_MAX_N = 8
+
+
+def _max_wrapped_diff(a: F64, b: F64, buf: F64) -> float:
+    """max_i of |a_i - b_i| wrapped to [0, pi] (finite (n,) inputs, n >= 1; ``buf`` (n,) is
+    scratch). Short vectors use Python floats with the same operations as
+    :func:`_wrap_abs_inplace` (fmod of a non-negative value, then the smaller of x and
+    2 pi - x), so the result is identical."""
+    if a.shape[0] <= _SCALAR_MAX_N:
+        worst = 0.0
+        for x, y in zip(a.tolist(), b.tolist(), strict=True):
+            d = abs(x - y) % _TWO_PI
+            d = min(d, _TWO_PI - d)
+            if d > worst:
+                worst = d
+        return worst
+    np.subtract(a, b, out=buf)
+    _wrap_abs_inplace(buf)
+    return float(buf.max())
 
 
 class ArmGate(_JointGate):
