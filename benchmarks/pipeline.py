@@ -9,7 +9,7 @@ process* (this script started with ``--client``) so that its Socket.IO/TLS encod
 synthesis do not count against the daemon's CPU or event loop. Two phases, one daemon each:
 
 - ``handle``: both controllers at 90 Hz over Socket.IO/TLS, squeeze held, each wrist on a 3-D
-  loop of 3 cm radius every 1.5 s (~13 cm/s: past the gate's 1 mm deadband every frame), the
+  loop of 2.5 cm radius every 1.5 s (~11 cm/s: past the gate's 1 mm deadband most frames), the
   trigger sweeping the closure every 3 s: both arms solve IK on every fresh frame, both hands
   follow the grasp synergy. Teleop mode ``handle``.
 - ``hand``: both hands over authenticated UDP at 60 Hz (right open <-> pinch, left open <->
@@ -98,8 +98,8 @@ TARGETS = {
 
 
 def _controller_script(t_s: float) -> dict[str, Any]:
-    """Both controllers: squeeze from 0.3 s, a 3-D loop of 3 cm radius every 1.5 s (~13 cm/s,
-    above the gate's 1 mm deadband at 90 Hz), the trigger sweeping the closure."""
+    """Both controllers: squeeze from 0.3 s, a 3-D loop of 2.5 cm radius every 1.5 s
+    (~11 cm/s, above the gate's 1 mm deadband at 90 Hz), the trigger sweeping the closure."""
     from mirrorlimb.operator import ControllerState, webxr_delta
 
     out = {}
@@ -113,8 +113,10 @@ def _controller_script(t_s: float) -> dict[str, Any]:
 
 
 def _loop_m(a: float) -> np.ndarray:
-    """A robot-frame displacement (m) on a 3-D loop through 0 at phase ``a`` = 0."""
-    return np.array([0.03 * np.sin(a), 0.03 * (np.cos(a) - 1.0), 0.015 * np.sin(2.0 * a)])
+    """A robot-frame displacement (m) on a 3-D loop through 0 at phase ``a`` = 0 (any two
+    points of it are at most ~5 cm apart)."""
+    r = 0.025
+    return np.array([r * np.sin(a), r * (np.cos(a) - 1.0), 0.5 * r * np.sin(2.0 * a)])
 
 
 def _hand_script() -> Any:
