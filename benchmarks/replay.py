@@ -10,8 +10,11 @@
    decoding included), the best of ``REPEATS`` runs.
 3. Per-stage tick cost during replay, from ``Pipeline.info.stage_ns``: p50 / p99 / mean per stage
    (us), ``tick_excl_physics`` (every stage but physics) and the whole tick.
-4. The physics ceiling: the same number of MuJoCo steps per tick with nothing else
-   (``physics_only_x_real_time``), i.e. the fastest a replay could ever be.
+4. The physics ceiling: the same number of MuJoCo steps per tick with nothing else, the robot
+   resting at home (``physics_only_x_real_time``), and from the physics stage of the replay
+   itself (``replay_physics_only_x_real_time``: moving arms and hands cost more): the fastest
+   a replay could ever be. ``outside_tick_us_per_tick`` is the replay's own work per tick
+   (reading the file, decoding the input, the check).
 5. Decoding cost per input frame, us: a two-controller WebXR handle frame and a two-hand WebXR
    hand frame (25 joints each), JSON parse, schema validation and the robot-frame conversion
    separately; and a UDP hand packet (``decode_packet``, live with its tag check and as replay
@@ -203,25 +206,29 @@ def main() -> None:
         if episode is None:
             raise SystemExit("the demo recorded no episode")
 
-        stage_ns: dict[str, list[int]] = {s: [] for s in STAGES}
-        totals: list[int] = []
-
-        def on_tick(info: TickInfo) -> None:
-            for s in STAGES:
-                stage_ns[s].append(info.stage_ns[s])
-            totals.append(sum(info.stage_ns.values()))
-
         runs = []
-        for i in range(1 if args.quick else REPEATS):
-            result = replay(episode, check=True, on_tick=on_tick if i == 0 else None)
+        for _ in range(1 if args.quick else REPEATS):
+            stage_ns: dict[str, list[int]] = {s: [] for s in STAGES}
+
+            def on_tick(info: TickInfo, into: dict[str, list[int]] = stage_ns) -> None:
+                for s in STAGES:
+                    into[s].append(info.stage_ns[s])
+
+            result = replay(episode, check=True, on_tick=on_tick)
             if not result.ok:
                 raise SystemExit(f"replay check failed: {result.to_dict()}")
-            runs.append(result)
-        best = min(runs, key=lambda r: r.wall_s)
-        excl = [t - p for t, p in zip(totals, stage_ns["physics"], strict=True)]
-        stages = {s: _stats_us(v) for s, v in stage_ns.items()}
+            runs.append((result, stage_ns))
+        best, best_stages = min(runs, key=lambda r: r[0].wall_s)
+        totals = [sum(v) for v in zip(*best_stages.values(), strict=True)]
+        excl = [t - p for t, p in zip(totals, best_stages["physics"], strict=True)]
+        stages = {s: _stats_us(v) for s, v in best_stages.items()}
         stages["tick_excl_physics"] = _stats_us(excl)
         stages["tick"] = _stats_us(totals)
+        period_us = 1e6 / cfg.control.rate_hz
+        physics = physics_ceiling(episode, best.ticks)
+        physics["replay_physics_mean_us"] = stages["physics"]["mean"]
+        physics["replay_physics_only_x_real_time"] = round(period_us / stages["physics"]["mean"], 1)
+        outside_us = best.wall_s / best.ticks * 1e6 - stages["tick"]["mean"]
         out: dict[str, Any] = {
             "benchmark": "replay",
             "quick": args.quick,
@@ -229,13 +236,14 @@ def main() -> None:
             "episode_s": round(best.sim_duration_s, 2),
             "ticks": best.ticks,
             "raw_payloads": best.raw_payloads,
-            "check_passed": all(r.ok for r in runs),
             "replay_wall_s": round(best.wall_s, 3),
             "speed_x_real_time": round(best.speed_x, 1),
-            "speed_x_runs": [round(r.speed_x, 1) for r in runs],
+            "speed_x_runs": [round(r.speed_x, 1) for r, _ in runs],
+            "check_passed": all(r.ok for r, _ in runs),
             "wall_us_per_tick": round(best.wall_s / best.ticks * 1e6, 1),
+            "outside_tick_us_per_tick": round(outside_us, 1),
             "stage_us": stages,
-            "physics": physics_ceiling(episode, best.ticks),
+            "physics": physics,
             "decode_us": decode_costs(args.quick),
         }
     print(json.dumps(out))
