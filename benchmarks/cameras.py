@@ -8,7 +8,8 @@
   (5 x 2 ms steps per tick, as the pipeline does) and calls ``offer()`` every tick, first with
   no cameras (baseline), then with the default rig (3 cameras, 320x240, 15 Hz). Reports the cost
   of ``offer()`` (us p50/p99/max), the physics work per tick and the tick's start lateness
-  (ms p50/p99/max) in both phases, and the frames delivered/dropped.
+  (ms p50/p99/max) in each phase, and the frames delivered/dropped. A third phase records the
+  head camera alone.
 
 Usage: python benchmarks/cameras.py [--quick]   (--quick: under 30 s)
 """
@@ -207,19 +208,22 @@ def offer_idle_cost(sim: Sim, n: int = 20_000) -> dict[str, float]:
 
 def control(sim: Sim, duration_s: float) -> dict[str, Any]:
     off = CameraRig(sim.model, RecordConfig(camera_rate_hz=0.0), _Counter())
-    baseline = _control_phase(sim, off, duration_s)  # cameras off: offer() returns at once
-    rig = CameraRig(sim.model, RecordConfig(), _Counter())  # defaults: 15 Hz, 320x240, all
-    if not rig.start():
-        return {"baseline": baseline, "error": rig.stats()["error"]}
-    try:
-        cams = _control_phase(sim, rig, duration_s)
-    finally:
-        rig.close()
-    return {
-        "config": {"rate_hz": rig.rate_hz, "size": "320x240", "cameras": list(rig.cameras)},
-        "baseline": baseline,
-        "with_cameras": cams,
+    out: dict[str, Any] = {
+        "config": {"rate_hz": 15.0, "size": "320x240"},
+        # cameras off: offer() returns at once
+        "baseline": _control_phase(sim, off, duration_s),
     }
+    for label, cameras in (("with_cameras", None), ("with_head_only", ("head",))):
+        rig = CameraRig(sim.model, RecordConfig(), _Counter(), cameras=cameras)
+        if not rig.start():
+            out["error"] = rig.stats()["error"]
+            return out
+        try:
+            out[label] = _control_phase(sim, rig, duration_s)
+        finally:
+            rig.close()
+        out[label]["cameras"] = list(rig.cameras)
+    return out
 
 
 def main() -> None:
@@ -227,7 +231,7 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="short run (< 30 s)")
     args = ap.parse_args()
     n_sets = 6 if args.quick else 40
-    duration_s = 4.0 if args.quick else 20.0
+    duration_s = 3.0 if args.quick else 20.0
     t0 = time.perf_counter()
     robot = load_robot("g1_dex")
     sim = Sim(robot)

@@ -3,6 +3,8 @@ lifecycle, failure to render, and a recorded episode holding the images."""
 
 from __future__ import annotations
 
+import os
+import sys
 import threading
 import tracemalloc
 from collections.abc import Iterator
@@ -14,7 +16,7 @@ import numpy as np
 import pytest
 import simplejpeg
 
-from mirrorlimb.cameras import CameraRig, default_renderer
+from mirrorlimb.cameras import CAMERA_THREAD_NICE, CameraRig, default_renderer
 from mirrorlimb.config import RecordConfig
 from mirrorlimb.errors import ConfigError
 from mirrorlimb.record import Recorder, image_bytes, read_episode
@@ -259,3 +261,18 @@ def test_images_land_in_the_episode(sim: Sim, egl: bool, tmp_path: Path) -> None
     assert m0["frame_id"] == "head_camera" and m0["format"] == "jpeg"
     img = simplejpeg.decode_jpeg(image_bytes(m0), colorspace="RGB")
     assert img.shape == (240, 320, 3) and img.std() > 10.0
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread nice is Linux's")
+def test_the_camera_thread_runs_at_lower_priority(sim: Sim, egl: bool) -> None:
+    require(egl, "offscreen rendering (MUJOCO_GL=egl) unavailable")
+    mine = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    rig = _rig(sim, Sink(), cameras=("head",))
+    assert rig.start()
+    try:
+        thread = next(t for t in threading.enumerate() if t.name == "cameras")
+        assert thread.native_id is not None
+        assert os.getpriority(os.PRIO_PROCESS, thread.native_id) >= CAMERA_THREAD_NICE
+        assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == mine  # only it
+    finally:
+        rig.close()
