@@ -171,3 +171,12 @@ def test_single_quaternion_fast_paths_match_batched(
     np.testing.assert_allclose(normalize_xyzw(-a), normalize_xyzw((-a)[None])[0], atol=1e-12)
     np.testing.assert_allclose(rotvec_from_xyzw(a), rotvec_from_xyzw(a[None])[0], atol=1e-9)
     np.testing.assert_allclose(xyzw_from_rotvec(v), xyzw_from_rotvec(v[None])[0], atol=1e-12)
+
+
+@settings(max_examples=200, deadline=None)
+@given(quats)
+def test_single_matrix_fast_path_matches_batched(q: np.ndarray) -> None:
+    R = matrix_from_xyzw(q)
+    one, batched = xyzw_from_matrix(R), xyzw_from_matrix(R[None])[0]
+    assert abs(float(np.dot(one, batched))) == pytest.approx(1.0, abs=1e-12)  # same rotation
+    np.testing.assert_allclose(matrix_from_xyzw(one), R, atol=1e-12)
