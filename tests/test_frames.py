@@ -139,7 +139,8 @@ def test_pose_transform_commutes(p: np.ndarray, q: np.ndarray, v: np.ndarray) ->
 def test_conversion_is_a_homomorphism(a: np.ndarray, b: np.ndarray) -> None:
     ab = frames.webxr_to_robot_quat(multiply_xyzw(a, b))
     a_b = multiply_xyzw(frames.webxr_to_robot_quat(a), frames.webxr_to_robot_quat(b))
-    np.testing.assert_allclose(normalize_xyzw(ab), normalize_xyzw(a_b), atol=1e-12)
+    # equal up to sign (q and -q are one rotation; w == 0 leaves the sign open)
+    assert abs(float(np.dot(normalize_xyzw(ab), normalize_xyzw(a_b)))) == pytest.approx(1.0)
 
 
 def test_vectorised_26_joints_match_one_by_one() -> None:
