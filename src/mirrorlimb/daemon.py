@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import logging
 import os
 import secrets
@@ -240,6 +241,11 @@ class Daemon:
                 "(another mirrorlimb running? choose another --udp-port)"
             ) from None
         self._open_viewer()
+        # The loaded models leave ~10^5 long-lived objects; a full garbage collection over them
+        # stops every thread for ~40 ms (a skipped tick, an event-loop stall). Move them out of
+        # the collector's reach once; later collections only scan what is new.
+        gc.collect()
+        gc.freeze()
         self.control.start()
         if self.record_on_start:
             await asyncio.to_thread(self._record_action, "start")
