@@ -37,6 +37,7 @@ from typing import Any, TextIO
 import numpy as np
 
 from mirrorlimb import __version__, config
+from mirrorlimb.cameras import CameraRig
 from mirrorlimb.config import Config
 from mirrorlimb.errors import MirrorlimbError
 from mirrorlimb.pipeline import STAGES, Pipeline, TickInfo
@@ -198,6 +199,7 @@ class Daemon:
         )
         self.hub.raw_sink = self.recorder.raw_sink
         self.pipeline.recorder = self.recorder
+        self.cameras = CameraRig(self.pipeline.sim.model, cfg.record, self.recorder.write_image)
         self.control = ControlLoop(self.pipeline, after_tick=self._after_tick)
         self.web: WebServer | None = None
         self.udp: UdpHandReceiver | None = None
@@ -244,6 +246,8 @@ class Daemon:
         # The loaded models leave ~10^5 long-lived objects; a full garbage collection over them
         # stops every thread for ~40 ms (a skipped tick, an event-loop stall). Move them out of
         # the collector's reach once; later collections only scan what is new.
+        if cfg.record.camera_rate_hz > 0:
+            await asyncio.to_thread(self.cameras.start)
         gc.collect()
         gc.freeze()
         self.control.start()
@@ -303,6 +307,7 @@ class Daemon:
         if self.udp is not None:
             await self.udp.close()
         await asyncio.to_thread(self.control.stop)
+        await asyncio.to_thread(self.cameras.close)
         saved = await asyncio.to_thread(self.recorder.stop)
         if saved is not None:
             self._episode_done(saved)
@@ -367,6 +372,8 @@ class Daemon:
     # -- status -------------------------------------------------------------------------------
 
     def _after_tick(self, info: TickInfo) -> None:
+        if self.recorder.recording:  # images only while an episode is open
+            self.cameras.offer(info.t_ns, self.pipeline.sim.data)
         # refresh the published robot state at 10 Hz, on the control thread (no data race)
         if info.index % max(1, round(self.pipeline.rate_hz / 10)) == 0:
             self._robot_state = self._build_robot_state()
@@ -414,6 +421,7 @@ class Daemon:
             "gate": gate,
             "control": control,
             "recording": recording,
+            "cameras": self.cameras.stats(),
             "robot_state": self._robot_state,
         }
 
