@@ -13,10 +13,10 @@ from mirrorlimb.record import EpisodeReader, image_bytes, read_episode
 
 @pytest.mark.slow
 def test_demo_records_an_episode_with_cameras_and_exits_0(tmp_path: Path) -> None:
+    cmd = [sys.executable, "-m", "mirrorlimb.cli", "demo", "--no-hands"]
     out = subprocess.run(
-        [sys.executable, "-m", "mirrorlimb.cli", "demo", "--no-hands", "--record-dir", str(tmp_path)],
-        capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
+        [*cmd, "--record-dir", str(tmp_path)], capture_output=True, text=True, timeout=300
+    )
     assert out.returncode == 0, out.stdout + out.stderr
     assert "demo finished: robot g1_dex" in out.stdout
     assert "input-to-command latency" in out.stdout
