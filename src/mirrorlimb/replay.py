@@ -44,7 +44,7 @@ from mirrorlimb.record import Recorder, _open_reader
 from mirrorlimb.robots import load_robot
 from mirrorlimb.transport.streams import InputHub
 from mirrorlimb.transport.udp import UdpHandReceiver
-from mirrorlimb.transport.web import ingest_payload
+from mirrorlimb.transport.web import SOURCE_HANDLE, STREAM_HAND, STREAM_HANDLE, ingest_payload
 
 DEFAULT_TOLERANCE_RAD = 1e-9
 
@@ -193,6 +193,15 @@ class _TwoTopics:
         return t_ns, json.loads(data)
 
 
+def _ingest(hub: InputHub, source: str, payload: bytes | str, recv_ns: int, max_bytes: int) -> None:
+    """``ingest_payload``, and an input the decoders fail on with something other than a
+    ProtocolError is dropped as ``internal``, as the live server does (it was recorded)."""
+    try:
+        ingest_payload(hub, source, payload, recv_ns, max_bytes)
+    except Exception:
+        hub.stats[STREAM_HANDLE if source == SOURCE_HANDLE else STREAM_HAND].dropped("internal")
+
+
 def _raw_payload(msg: dict[str, Any]) -> bytes | str:
     if msg.get("encoding") == "base64":
         return base64.b64decode(msg["payload"])
@@ -269,7 +278,7 @@ def replay(
                         payload if isinstance(payload, bytes) else payload.encode(), recv_ns
                     )
                 else:
-                    ingest_payload(hub, source, payload, recv_ns, max_bytes)
+                    _ingest(hub, source, payload, recv_ns, max_bytes)
                 result.raw_payloads += 1
             if hub.ingest_count != target:
                 result.starved_ticks += 1
