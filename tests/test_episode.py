@@ -120,7 +120,8 @@ def test_every_topic_present_and_valid_against_its_schema(episode: Path) -> None
             jsonschema.validate(msg, schema)
         seen[topic] += 1
     expected = {
-        "/input/raw", "/gate", "/target/left", "/target/right", "/ik", "/command/joints",
+        "/input/raw", "/input/handle", "/input/hand", "/gate", "/target/left", "/target/right",
+        "/ik", "/command/joints",
         "/state/joints", "/tf", "/metrics",
     }  # fmt: skip
     assert expected <= set(seen), sorted(seen)

@@ -129,7 +129,7 @@ class ControlLoop:
             t0 = time.perf_counter_ns()
             try:
                 with self.lock:
-                    info = self.pipeline.tick(t_tick)
+                    info = self.pipeline.tick(t_tick, started_ns=clock())
             except Exception:  # a bug must not kill the loop silently; hold and report
                 self.errors += 1
                 log.exception("control tick failed (tick %d)", self.ticks)
@@ -217,7 +217,8 @@ class Daemon:
     async def start(self) -> None:
         """Bind the servers, start the control loop and print the banner."""
         self._loop = asyncio.get_running_loop()
-        self._stop = asyncio.Event()
+        if self._stop is None:
+            self._stop = asyncio.Event()
         cfg = self.cfg
         self.cert = await asyncio.to_thread(
             tls.resolve_certificate, cfg.server.cert_file, cfg.server.key_file
@@ -277,17 +278,21 @@ class Daemon:
         return addrs[0] if addrs else "127.0.0.1"
 
     async def run(self) -> int:
-        """Start, serve until a signal or :meth:`request_stop`, shut down; returns 0."""
-        await self.start()
-        assert self._stop is not None
+        """Start, serve until a signal or :meth:`request_stop`, shut down; returns 0.
+
+        The signal handlers are installed before anything starts, so a SIGINT/SIGTERM at any
+        moment (even right after the banner) shuts down cleanly and finishes the episode.
+        """
         loop = asyncio.get_running_loop()
+        self._stop = stop = asyncio.Event()
         installed = []
         for sig in (signal.SIGINT, signal.SIGTERM):
             with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
-                loop.add_signal_handler(sig, self._stop.set)
+                loop.add_signal_handler(sig, stop.set)
                 installed.append(sig)
         try:
-            await self._stop.wait()
+            await self.start()
+            await stop.wait()
         finally:
             for sig in installed:
                 loop.remove_signal_handler(sig)

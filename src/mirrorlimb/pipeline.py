@@ -41,6 +41,7 @@ from mirrorlimb.ik import ArmIK, ArmTarget, IkResult
 from mirrorlimb.retarget import DexRetargeter, GripperMapper, make_retargeter
 from mirrorlimb.robots import Robot
 from mirrorlimb.rotations import F64
+from mirrorlimb.schema import HandFrame, HandleFrame
 from mirrorlimb.sim import Sim
 from mirrorlimb.teleop import ArmIntent, ArmTeleop, Event, Source
 from mirrorlimb.transport.streams import InputHub, Sample, SlotSnapshot
@@ -87,6 +88,8 @@ class _Arm:
     wrist_pos: F64 = field(default_factory=lambda: np.zeros(3))
     wrist_quat: F64 = field(default_factory=lambda: np.array([0.0, 0.0, 0.0, 1.0]))
     fk_q: list[float] = field(default_factory=list)  # arm joints of the last FK
+    new_handle: Sample[Any] | None = None  # fresh samples taken in this tick (for recording)
+    new_hand: Sample[Any] | None = None
 
 
 @dataclass
@@ -227,8 +230,12 @@ class Pipeline:
 
     # -- the tick ----------------------------------------------------------------------------
 
-    def tick(self, t_ns: int) -> TickInfo:
-        """Run one control tick at time ``t_ns``; returns the (reused) :class:`TickInfo`."""
+    def tick(self, t_ns: int, started_ns: int | None = None) -> TickInfo:
+        """Run one control tick at time ``t_ns``; returns the (reused) :class:`TickInfo`.
+
+        ``started_ns`` (same clock) is when the tick really began, if later than scheduled;
+        it only feeds the input-to-command latency metric, never a decision.
+        """
         info = self.info
         info.t_ns = t_ns
         info.index = self.ticks
@@ -249,6 +256,7 @@ class Pipeline:
 
         # 1. teleop
         for side, arm in self.arms.items():
+            arm.new_handle = arm.new_hand = None
             handle, handle_fresh = self._take(snap.handle.get(side), arm, "handle", t_ns)
             hand, hand_fresh = self._take(snap.hand.get(side), arm, "hand", t_ns)
             self._wrist_fk(arm)
@@ -323,9 +331,12 @@ class Pipeline:
                 d = self.robot.q_home_rad[arm.idx] - self.q_des[arm.idx]
                 self.q_des[arm.idx] += np.clip(d, -self._home_step, self._home_step)
         self._apply_command(info)
-        if newest_recv is not None:
-            info.input_to_command_ns = t_ns - newest_recv
         t6 = time.perf_counter_ns()
+        if newest_recv is not None:
+            # receive -> command applied, on the input's clock: when the tick really started
+            # (the control loop passes it; replay runs on the scheduled time) plus its work
+            start = t_ns if started_ns is None else started_ns
+            info.input_to_command_ns = start + (t6 - t0) - newest_recv
         self.sim.step(self.n_substeps)
         t7 = time.perf_counter_ns()
         stage["physics"] = t7 - t6
@@ -365,6 +376,11 @@ class Pipeline:
             arm.seen_hand = version
         if sample is None or t_ns - sample.recv_ns > self.stale_ns:
             return None, False
+        if fresh:  # recorded as /input/handle or /input/hand by this tick
+            if kind == "handle":
+                arm.new_handle = sample
+            else:
+                arm.new_hand = sample
         return sample.frame, fresh
 
     @staticmethod
@@ -425,6 +441,13 @@ class Pipeline:
 
     def _record(self, rec: RecorderLike, t_ns: int, info: TickInfo) -> None:
         names = self.robot.joint_names
+        for arm in self.arms.values():
+            # the normalised input this tick took in (robot frame, paper schema)
+            sh, sn = arm.new_handle, arm.new_hand
+            if sh is not None:
+                rec.write("/input/handle", t_ns, HandleFrame(sh.timestamp_ms, (sh.frame,), sh.seq))
+            if sn is not None:
+                rec.write("/input/hand", t_ns, HandFrame(sn.timestamp_ms, (sn.frame,), sn.seq))
         for side, d in info.decisions.items():
             if d is not None:
                 rec.write("/gate", t_ns, partial(mcap_schemas.gate_message, side, d))

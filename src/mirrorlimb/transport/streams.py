@@ -39,6 +39,9 @@ class Sample(Generic[T]):
     seq: int
     recv_ns: int
     source: str = ""
+    #: the sender's timestamp: WebXR frames' ``timestamp`` (Unix ms); UDP packets' sender
+    #: clock in ms (its epoch is the headset's own)
+    timestamp_ms: int = 0
 
 
 class _Counter:

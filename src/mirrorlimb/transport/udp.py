@@ -234,7 +234,8 @@ class UdpHandReceiver:
         side = HANDEDNESS[hand_id]
         pos, quat = robot[:, :3], robot[:, 3:]
         hand = Hand(_HAND_IDS[hand_id], side, Pose(pos[WRIST], quat[WRIST]), pos, quat)
-        self._hub.hand[side].put(Sample(hand, seq, recv_ns, source))
+        stamp_ms = pkt.sender_ns // 1_000_000 if pkt.sender_ns >= 0 else 0
+        self._hub.hand[side].put(Sample(hand, seq, recv_ns, source, stamp_ms))
         self._stats.accepted(recv_ns)
         guard.accepted(source, hand_id, recv_ns)
         self._prev_robot[hand_id] = robot

@@ -597,11 +597,15 @@ def put_frame(
     """Put each side of a robot-frame frame into the hub's slots; count it as accepted."""
     if isinstance(robot_frame, schema.HandleFrame):
         for h in robot_frame.data:
-            hub.handle[h.handedness].put(Sample(h, robot_frame.seq, recv_ns, source))
+            hub.handle[h.handedness].put(
+                Sample(h, robot_frame.seq, recv_ns, source, robot_frame.timestamp)
+            )
         hub.stats[STREAM_HANDLE].accepted(recv_ns)
     else:
         for hand in robot_frame.data:
-            hub.hand[hand.handedness].put(Sample(hand, robot_frame.seq, recv_ns, source))
+            hub.hand[hand.handedness].put(
+                Sample(hand, robot_frame.seq, recv_ns, source, robot_frame.timestamp)
+            )
         hub.stats[STREAM_HAND].accepted(recv_ns)
 
 
