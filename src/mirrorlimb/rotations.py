@@ -127,6 +127,23 @@ def xyzw_from_matrix(R: NDArray[np.floating]) -> F64:
     return normalize_xyzw(q)
 
 
+#: A quaternion as a plain ``(x, y, z, w)`` tuple, for per-tick scalar math without arrays.
+QuatTuple = tuple[float, float, float, float]
+
+
+def multiply_tuple_xyzw(a: QuatTuple, b: QuatTuple) -> QuatTuple:
+    """Hamilton product ``a * b`` of plain tuples: the same arithmetic as
+    :func:`multiply_xyzw`'s single-quaternion path, operation for operation."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return (
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+        aw * bw - ax * bx - ay * by - az * bz,
+    )
+
+
 def multiply_xyzw(a_xyzw: NDArray[np.floating], b_xyzw: NDArray[np.floating]) -> F64:
     """Hamilton product ``a * b`` (rotation b first, then a)."""
     a = np.asarray(a_xyzw, dtype=np.float64)

@@ -23,6 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mirrorlimb.config import GateConfig
+from mirrorlimb.rotations import multiply_tuple_xyzw
 
 F64 = NDArray[np.float64]
 
@@ -36,15 +37,7 @@ INITIAL_VELOCITY_SIGMA_M_S = 0.1
 Quat = tuple[float, float, float, float]
 
 
-def _quat_mul(a: Quat, b: Quat) -> Quat:
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return (
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-        aw * bw - ax * bx - ay * by - az * bz,
-    )
+_quat_mul = multiply_tuple_xyzw
 
 
 def _quat_exp(rx: float, ry: float, rz: float) -> Quat:

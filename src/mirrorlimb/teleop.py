@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mirrorlimb.config import TeleopConfig
-from mirrorlimb.rotations import F64
+from mirrorlimb.rotations import F64, multiply_tuple_xyzw
 from mirrorlimb.schema import Hand, Handle
 
 THUMB_TIP = 5
@@ -107,16 +107,7 @@ def _axis(h: Handle, index: int) -> float:
 _Q = tuple[float, float, float, float]
 
 
-def _mul(a: _Q, b: _Q) -> _Q:
-    """Hamilton product ``a * b`` (``rotations.multiply_xyzw``)."""
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return (
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-        aw * bw - ax * bx - ay * by - az * bz,
-    )
+_mul = multiply_tuple_xyzw
 
 
 def _conj(q: _Q) -> _Q:
