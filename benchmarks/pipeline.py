@@ -201,7 +201,7 @@ class Probe:
         inner_tick = d.pipeline.tick
         inner_hook: Callable[[Any], None] | None = d.control._after_tick
 
-        def tick(t_ns: int) -> Any:
+        def tick(t_ns: int, started_ns: int | None = None) -> Any:
             prof = self.profile
             if prof is not None and self.active != self._profiling:
                 if self.active:
@@ -213,7 +213,7 @@ class Probe:
                 path = f"/proc/self/task/{threading.get_native_id()}/schedstat"
                 self._fd = os.open(path, os.O_RDONLY) if os.path.exists(path) else 0
             w0, c0, q0 = time.perf_counter_ns(), time.thread_time_ns(), self._rq_wait_ns()
-            info = inner_tick(t_ns)
+            info = inner_tick(t_ns, started_ns)
             w1, c1, q1 = time.perf_counter_ns(), time.thread_time_ns(), self._rq_wait_ns()
             self._last = (w1 - w0, c1 - c0, q1 - q0)
             return info
@@ -484,6 +484,8 @@ async def run_phase(
             "control.rate_hz": RATE_HZ,
             "teleop.mode_left": mode,
             "teleop.mode_right": mode,
+            # cameras render on a CPU-only machine's cores: measured apart (benchmarks/cameras.py)
+            "record.camera_rate_hz": 0.0,
         }
     )
     d = Daemon(cfg, robot=robot, out=io.StringIO())
