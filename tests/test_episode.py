@@ -296,3 +296,8 @@ def test_sigint_finishes_the_open_episode(tmp_path: Path) -> None:
     reader = EpisodeReader(files[0])
     n = sum(1 for _ in reader.messages({"/command/joints"}))
     assert reader.complete and not reader.truncated and n >= 50
+
+
+def test_metadata_joint_names_are_a_json_list(episode: Path) -> None:
+    names = json.loads(read_metadata(episode)["joint_names"])
+    assert isinstance(names, list) and len(names) == 28 and names[0].endswith("_joint")

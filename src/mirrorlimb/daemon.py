@@ -22,6 +22,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import gc
+import json
 import logging
 import os
 import secrets
@@ -195,7 +196,7 @@ class Daemon:
             robot=self.robot.name,
             config_text=config.to_toml(cfg),
             version=__version__,
-            extra_metadata={"joint_names": ",".join(self.robot.joint_names)},
+            extra_metadata={"joint_names": json.dumps(list(self.robot.joint_names))},
         )
         self.hub.raw_sink = self.recorder.raw_sink
         self.pipeline.recorder = self.recorder

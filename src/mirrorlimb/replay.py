@@ -250,7 +250,7 @@ def replay(
             robot=robot.name,
             config_text=meta["config"],
             version=__version__,
-            extra_metadata={"replayed_from": src.name, "joint_names": ",".join(names)},
+            extra_metadata={"replayed_from": src.name, "joint_names": json.dumps(list(names))},
         )
         recorder.start(metadata={"initial_state": pipeline.initial_state()})
         pipeline.recorder = recorder
