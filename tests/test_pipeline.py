@@ -1,0 +1,80 @@
+"""The control tick on its own: scripted input, no sockets, no clock."""
+
+from __future__ import annotations
+
+import gc
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from mirrorlimb import config
+from mirrorlimb.pipeline import Pipeline
+from mirrorlimb.robots import Robot, load_robot
+from mirrorlimb.schema import Button, Handle, Pose
+from mirrorlimb.transport.streams import InputHub, Sample
+
+PERIOD_NS = 10_000_000
+
+
+@pytest.fixture(scope="module")
+def g1() -> Robot:
+    return load_robot("g1_dex")
+
+
+def _handle(side: str, pos: np.ndarray, squeeze: float, trigger: float = 0.0) -> Handle:
+    buttons = [Button(False, False, 0.0) for _ in range(7)]
+    buttons[0] = Button(trigger >= 1.0, trigger > 0, trigger)
+    buttons[1] = Button(squeeze >= 1.0, squeeze > 0, squeeze)
+    quat = np.array([0.0, 0.0, 0.0, 1.0])
+    return Handle(side, side, ("pico-4",), tuple(buttons), np.zeros(4), Pose(pos, quat), None)
+
+
+def _drive(p: Pipeline, hub: InputHub, k: int) -> None:
+    t = k * PERIOD_NS
+    x = 0.02 * np.sin(k * 0.02)
+    for side, y in (("right", -0.2), ("left", 0.2)):
+        pos = np.array([0.3 + x, y, 0.9 + 0.5 * x])
+        hub.handle[side].put(Sample(_handle(side, pos, 1.0, 0.5 + x * 10), k, t - 2_000_000))
+    p.tick(t)
+
+
+def test_tick_allocates_nothing_that_stays(g1: Robot) -> None:
+    hub = InputHub()
+    p = Pipeline(config.load(), g1, hub)
+    for k in range(200):  # warm up: engage, caches, first solves
+        _drive(p, hub, k)
+    gc.collect()
+    tracemalloc.start()
+    snap0 = tracemalloc.take_snapshot()
+    for k in range(200, 1200):
+        _drive(p, hub, k)
+    gc.collect()  # what is left is held by the pipeline, not garbage waiting for a collection
+    snap1 = tracemalloc.take_snapshot()
+    tracemalloc.stop()
+    grown = sum(s.size_diff for s in snap1.compare_to(snap0, "filename") if s.size_diff > 0)
+    assert grown < 64 * 1024, f"{grown} bytes kept over 1000 ticks"
+    assert p.engaged() == {"left": True, "right": True}
+
+
+def test_non_finite_desired_joints_never_reach_the_simulator(g1: Robot) -> None:
+    hub = InputHub()
+    p = Pipeline(config.load(), g1, hub)
+    p.tick(0)
+    before = p.sim.command().copy()
+    p.q_des[3] = np.nan  # as if a stage produced garbage
+    p.tick(PERIOD_NS)
+    assert np.all(np.isfinite(p.sim.command()))
+    assert p.info.nonfinite_blocked == 1
+    np.testing.assert_allclose(p.sim.command(), before, atol=1e-12)
+
+
+def test_commands_respect_the_joint_speed_limit(g1: Robot) -> None:
+    cfg = config.load(overrides={"control.max_joint_speed_rad_s": 1.0})
+    hub = InputHub()
+    p = Pipeline(cfg, g1, hub)
+    p.tick(0)
+    q0 = p.q_cmd.copy()
+    p.q_des[:] = np.clip(q0 + 1.0, g1.q_lower_rad, g1.q_upper_rad)  # a 1 rad jump everywhere
+    p.tick(PERIOD_NS)
+    assert float(np.max(np.abs(p.q_cmd - q0))) <= 1.0 * p.period_s + 1e-12
