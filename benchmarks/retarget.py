@@ -4,8 +4,11 @@ Ground truth: smooth random trajectories of the robot hand's own joints (sinusoi
 limits, 90 Hz); each frame the robot fingertips are turned into a 26-joint human hand (scaled by
 1/scale, moving wrist) with ``retarget.synthesize_human_hand``; the retargeter, warm started
 frame to frame, must put the robot tips back where the ground-truth pose had them. Also: cold
-starts on fresh random poses, and the synthetic_hand presets (a human-proportioned hand, no
-ground truth: tip error is to the scaled human targets).
+starts on fresh random poses, the synthetic_hand presets (a human-proportioned hand, no
+ground truth: tip error is to the scaled human targets), and ``human_hands``: a 60 Hz stream of
+blended synthetic_hand presets (``cycling_script``) with default settings, each step warm
+started from the previous result as the control tick does (cost and iterations on targets the
+three-finger hand cannot reach).
 
 Usage: ``python benchmarks/retarget.py [--quick] [--robot g1_dex]``. Prints one JSON object.
 """
@@ -156,6 +159,70 @@ def run_presets(rt: DexRetargeter, side: str, n: int) -> dict[str, Any]:
     }
 
 
+HUMAN_RATE_HZ = 60.0  # the hand stream's rate (UDP senders, synthetic_hand.SyntheticHandSender)
+
+
+def human_stream(side: str, n: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``n`` frames at 60 Hz of synthetic_hand.cycling_script (blended presets, wrist swaying)."""
+    script = synthetic_hand.cycling_script(sides=(side,))
+    out = []
+    for k in range(n):
+        shape, wpos, wquat = script(k / HUMAN_RATE_HZ)[side]
+        out.append(synthetic_hand.hand_joints(side, shape, wpos, wquat))
+    return out
+
+
+def run_human_hands(
+    rt: DexRetargeter, frames: list[tuple[np.ndarray, np.ndarray]], repeats: int
+) -> dict[str, Any]:
+    """A human-proportioned hand as the live daemon sees it: default settings, nominal scale,
+    each step warm started from the previous result (as ``Pipeline`` passes ``q_des``).
+
+    The targets are out of the Dex3's reach by centimetres, so ``target_err_mm`` (robot tip to
+    scaled human tip) stays large; what matters is the cost and that the pose does not change.
+    ``us_*`` from the first pass; ``*_best_of_n`` per frame over identical passes.
+    """
+    passes, errs, iters, pinch = [], [], [], []
+    restarts = 0
+    for rep in range(repeats):
+        rt.reset()
+        rt.restart_count = 0
+        q: np.ndarray | None = None
+        times_us = []
+        for pos, quat in frames:
+            t0 = time.perf_counter_ns()
+            res = rt.step(pos, quat, q)
+            times_us.append((time.perf_counter_ns() - t0) / 1e3)
+            q = res.q_rad
+            if rep == 0:
+                errs.append(res.tip_err_m)
+                iters.append(res.iterations)
+                pinch.append(res.pinch)
+        if rep == 0:
+            restarts = rt.restart_count
+        passes.append(times_us)
+    first = passes[0]
+    best = np.min(np.asarray(passes), axis=0).tolist()
+    steady = first[int(HUMAN_RATE_HZ) :]  # after the first second (engage, restarts)
+    return {
+        "frames": len(frames),
+        "rate_hz": HUMAN_RATE_HZ,
+        "us_p50": round(pct(first, 50), 1),
+        "us_p99": round(pct(first, 99), 1),
+        "us_max": round(max(first), 1),
+        f"us_p50_best_of_{repeats}": round(pct(best, 50), 1),
+        f"us_p99_best_of_{repeats}": round(pct(best, 99), 1),
+        "us_p99_after_first_s": round(pct(steady, 99), 1),
+        "target_err_mm_p50": round(pct(errs, 50) * 1e3, 2),
+        "target_err_mm_max": round(max(errs) * 1e3, 2),
+        "iterations_mean": round(float(np.mean(iters)), 2),
+        "iterations_p99": round(pct(iters, 99), 1),
+        "iterations_max": int(max(iters)),
+        "pinch_frames": int(np.count_nonzero(np.asarray(pinch) > 0.0)),
+        "restarts": restarts,
+    }
+
+
 def dex_retargeting_status() -> dict[str, Any]:
     try:
         import dex_retargeting  # type: ignore[import-not-found]  # noqa: F401
@@ -170,6 +237,7 @@ def main() -> int:
     ap.add_argument("--robot", default="g1_dex")
     args = ap.parse_args()
     n_track, n_cold, n_preset = (300, 100, 180) if args.quick else (3000, 1000, 1260)
+    n_human = 720 if args.quick else 2160  # one or three 12 s cycles of the presets
     repeats = 3
 
     robot = load_robot(args.robot)
@@ -198,6 +266,11 @@ def main() -> int:
         presets = run_presets(
             DexRetargeter(robot.pin_model, hand, RetargetConfig()), hand.name, n_preset
         )
+        human = run_human_hands(
+            DexRetargeter(robot.pin_model, hand, RetargetConfig()),
+            human_stream(hand.name, n_human),
+            repeats,
+        )
         out["hands"][hand.name] = {
             "frames": n_track,
             "us_p50": tracking["us_p50"],
@@ -209,6 +282,7 @@ def main() -> int:
             "tracking_without_pinch_prior": tracking_no_pinch,
             "cold_start": cold,
             "synthetic_hand_presets": presets,
+            "human_hands": human,
         }
     json.dump(out, sys.stdout, indent=1)
     sys.stdout.write("\n")

@@ -43,6 +43,7 @@ from mirrorlimb.rotations import F64, matrix_from_xyzw, xyzw_from_matrix
 log = logging.getLogger(__name__)
 
 _dposv = scipy.linalg.lapack.dposv  # 7x7 SPD solve without numpy.linalg's per-call overhead
+_dpotrs = scipy.linalg.lapack.dpotrs  # another right-hand side with dposv's Cholesky factor
 _clip = np.clip
 _update_frame = pin.updateFramePlacement
 _frame_jacobian = pin.getFrameJacobian
@@ -289,8 +290,38 @@ class DexRetargeter:
         self._targets = np.zeros((3, 3))  # model frame
         self._err3 = [np.zeros((3, 3)), np.zeros((3, 3))]
         self._err = [e.reshape(9) for e in self._err3]  # views
-        self._jt = [np.zeros((9, n)), np.zeros((9, n))]
-        self._jt_rows = [[jt[3 * k : 3 * k + 3] for k in range(3)] for jt in self._jt]  # views
+        self._tips = [np.zeros((3, 3)), np.zeros((3, 3))]  # model frame
+        self._kin_q: list[list[float]] = [[], []]  # where each slot's kinematics were taken
+        # Per slot: the tip Jacobians (18, n), rows 0-8 linear (d tips / dq: thumb, index,
+        # middle) and rows 9-17 angular (the joint axes in the model frame), as views.
+        self._jc = [np.zeros((18, n)), np.zeros((18, n))]
+        self._jt = [jc[:9] for jc in self._jc]
+        self._ja = [jc[9:] for jc in self._jc]
+        self._jt_rows = [[jt[3 * k : 3 * k + 3] for k in range(3)] for jt in self._jt]
+        self._ja_rows = [[ja[3 * k : 3 * k + 3] for k in range(3)] for ja in self._ja]
+        # Newton's Hessian is the upper triangle (mirrored) of jc' [W; K] jt, where K is the
+        # block diagonal of [r_k]x' (r = W e + b, k = thumb, index, middle): the second
+        # derivative of a tip, d2 p / dq_i dq_j = a_i x J_j for joint i upstream of j, weighted
+        # by r. In a Pinocchio model a parent's velocity index is below its children's, so
+        # "upstream" is i <= j. K (81,) = r (9,) . _skew_basis (9, 81).
+        self._WK = np.zeros((18, 9))
+        self._K_flat = self._WK[9:].reshape(81)  # view
+        basis = np.zeros((9, 9, 9))
+        for k in range(3):
+            o = 3 * k
+            for row, col, comp, sign in (
+                (0, 1, 2, 1.0),
+                (0, 2, 1, -1.0),
+                (1, 0, 2, -1.0),
+                (1, 2, 0, 1.0),
+                (2, 0, 1, 1.0),
+                (2, 1, 0, -1.0),
+            ):
+                basis[o + comp, o + row, o + col] = sign
+        self._skew_basis = basis.reshape(9, 81)
+        self._upper = np.triu(np.ones((n, n), dtype=bool))
+        self._eye = np.eye(n)
+        self._s = np.zeros(n)
         self._we = [np.zeros(9), np.zeros(9)]
         self._tips_h = np.zeros((3, 3))
         self._lo_list: list[float] = self._lo_m.tolist()
@@ -302,7 +333,9 @@ class DexRetargeter:
         d01, d02 = E[0] - E[1], E[0] - E[2]
         self._W_base: F64 = np.eye(9) + cfg.pair_weight * (d01.T @ d01 + d02.T @ d02)
         self._W_pinch: F64 = d01.T @ d01
-        self._W = self._W_base.copy()
+        self._W = self._WK[:9]  # view: the weights of the Hessian product
+        np.copyto(self._W, self._W_base)
+        self._init_cost_floor()
         self._b = np.zeros(9)
         self._c0 = 0.0
         self._beta = 0.0
@@ -331,6 +364,35 @@ class DexRetargeter:
                         f" wrist frame {hand.wrist_frame!r} through the hand's joints"
                     )
                 j = int(model.parents[j])
+
+    def _init_cost_floor(self) -> None:
+        """Planar fingers (revolute joints with parallel axes) for :meth:`_cost_floor`."""
+        m, d = self._m, self._d
+        pin.computeJointJacobians(m, d, self._seeds[0])
+        fingers: list[int] = []
+        axes: list[F64] = []
+        offsets: list[float] = []
+        for k, fid in enumerate(self._tip_fids):
+            tip = np.array(_update_frame(m, d, fid).translation)
+            J = np.array(_frame_jacobian(m, d, fid, _LWA))
+            ang = np.linalg.norm(J[3:], axis=0)
+            chain = np.flatnonzero((ang > 1e-9) | (np.linalg.norm(J[:3], axis=0) > 1e-12))
+            if chain.size == 0 or np.any(ang[chain] <= 1e-9):
+                continue  # no joints, or a prismatic one
+            ax = J[3:, chain] / ang[chain]
+            if np.all(np.abs(ax.T.dot(ax[:, 0])) > 1.0 - 1e-9):
+                fingers.append(k)
+                axes.append(ax[:, 0].copy())
+                offsets.append(float(ax[:, 0].dot(tip)))
+        self._floor_fingers = fingers
+        self._floor_axes = axes
+        self._floor_offsets = offsets
+        P = np.zeros((len(fingers), 9))
+        for row, (k, a) in enumerate(zip(fingers, axes, strict=True)):
+            P[row, 3 * k : 3 * k + 3] = a
+        self._floor_G: F64 = (
+            np.linalg.inv(P.dot(np.linalg.solve(self._W_base, P.T))) if fingers else P[:, :0]
+        )
 
     def _to_model(self, q_hand: F64) -> F64:
         q = np.zeros(self._m.nq)
@@ -512,8 +574,12 @@ class DexRetargeter:
             else:
                 self._q[:] = best_q
                 self._restart_failures += 1
-                if self._restart_failures >= len(self._seeds) - 1:
-                    # Out of reach from every seed: only a clearly worse error retries.
+                if (
+                    self._restart_failures >= len(self._seeds) - 1
+                    or self._cost_floor() >= 0.5 * cost
+                ):
+                    # Out of reach from every seed (or provably no pose halves the cost, so
+                    # no other seed could be kept): only a clearly worse error retries.
                     self._restart_floor_m = err
                     self._restart_failures = 0
                     self._restart_wait = self._restart_pause
@@ -525,66 +591,133 @@ class DexRetargeter:
         self._last = RetargetResult(q_hand, err, iters, beta)
         return RetargetResult(q_hand.copy(), err, iters, beta)
 
+    def _cost_floor(self) -> float:
+        """A lower bound of the cost (no pinch) over all poses, for the current targets.
+
+        A finger whose joints all turn about parallel axes moves its tip in a fixed plane: the
+        tip's offset from that plane along the axis is the same for every pose, and so is its
+        error's component along the axis. The least cost with those components fixed and every
+        other component free is ``0.5 l' G l`` (``_floor_G``). 0 without such fingers.
+        """
+        if not self._floor_fingers:
+            return 0.0
+        t = self._targets
+        ell = [
+            k - float(a.dot(t[f]))
+            for f, a, k in zip(
+                self._floor_fingers, self._floor_axes, self._floor_offsets, strict=True
+            )
+        ]
+        v = np.array(ell)
+        return 0.5 * float(v.dot(self._floor_G.dot(v)))
+
     def _frame_err(self, slot: int) -> float:
         """Largest tip error (m) of the state in ``slot``."""
-        e = self._err[slot]
-        return math.sqrt(float((e * e).reshape(3, 3).sum(axis=1).max()))
+        x0, y0, z0, x1, y1, z1, x2, y2, z2 = self._err[slot].tolist()
+        return math.sqrt(
+            max(
+                x0 * x0 + y0 * y0 + z0 * z0,
+                x1 * x1 + y1 * y1 + z1 * z1,
+                x2 * x2 + y2 * y2 + z2 * z2,
+            )
+        )
 
     def _solve(self) -> tuple[float, int, int]:
         """Projected Levenberg-Marquardt from ``self._q``; returns (cost, slot, iterations).
 
-        Leaves the solution in ``self._q`` and its tip errors in ``self._err[slot]``.
+        Newton's Hessian (Gauss-Newton plus the tips' second derivatives weighted by the
+        residual: out-of-reach targets leave a residual of centimetres, where Gauss-Newton
+        alone overshoots). Leaves the solution in ``self._q`` and its tip errors in
+        ``self._err[slot]``.
         """
         cfg = self.cfg
         q, q_try = self._q, self._q_try
         lo, hi = self._lo_m, self._hi_m
         np.minimum(np.maximum(q, lo, out=q), hi, out=q)
-        W = self._W
         lo_l, hi_l = self._lo_list, self._hi_list
         n = self._perm.size
-        diag_step = n + 1
-        cur, alt = 0, 1
-        cost = self._evaluate(q, cur)
+        eye = self._eye
+        s = self._s
+        ql: list[float] = q.tolist()
+        if ql == self._kin_q[1]:  # kinematics already known (warm start = the last result)
+            cur, alt = 1, 0
+            cost = self._residual(cur)
+        elif ql == self._kin_q[0]:
+            cur, alt = 0, 1
+            cost = self._residual(cur)
+        else:
+            cur, alt = 0, 1
+            cost = self._evaluate(q, cur)
         lam = cfg.damping
         iters = 0
+        linearized = False
+        H = g = eye
         for _ in range(cfg.max_iterations):
             if cost < _COST_DONE:
                 break
-            Jt = self._jt[cur]
-            H = Jt.T.dot(W.dot(Jt))
-            g = Jt.T.dot(self._we[cur])
-            # Joints pinned at a bound by the descent direction are taken out of the step.
-            ql, gl = q.tolist(), g.tolist()
-            pinned = [
-                i
-                for i in range(n)
-                if (ql[i] <= lo_l[i] and gl[i] > 0.0) or (ql[i] >= hi_l[i] and gl[i] < 0.0)
-            ]
-            if pinned:
-                H[pinned, :] = 0.0
-                H[:, pinned] = 0.0
-                g[pinned] = 0.0
-                H[pinned, pinned] = 1.0
-            H.ravel()[::diag_step] += lam  # H is a fresh contiguous array: ravel is a view
-            _, dq, info = _dposv(H, g)
+            if not linearized:  # a new point: its gradient and Hessian (kept on a rejection)
+                Jt = self._jt[cur]
+                r = self._we[cur]
+                g = Jt.T.dot(r)
+                np.dot(r, self._skew_basis, out=self._K_flat)
+                M = self._jc[cur].T.dot(self._WK.dot(Jt))
+                H = np.where(self._upper, M, M.T)
+                # Joints pinned at a bound by the descent direction are taken out of the step.
+                ql, gl = q.tolist(), g.tolist()
+                pinned = [
+                    i
+                    for i in range(n)
+                    if (ql[i] <= lo_l[i] and gl[i] > 0.0) or (ql[i] >= hi_l[i] and gl[i] < 0.0)
+                ]
+                for i in pinned:  # few: basic indexing beats fancy indexing here
+                    H[i, :] = 0.0
+                    H[:, i] = 0.0
+                    H[i, i] = 1.0
+                    g[i] = 0.0
+                linearized = True
+            # Far from the optimum the Hessian may be indefinite: damping until it is not.
+            chol, dq, info = _dposv(H + lam * eye, g)
             if info != 0:
-                break
+                lam *= 10.0
+                if lam > _LAMBDA_MAX:
+                    break
+                continue
             big = max(map(abs, dq.tolist()))
             if big > _MAX_STEP_RAD:
                 dq *= _MAX_STEP_RAD / big
             np.subtract(q, dq, out=q_try)
             np.minimum(np.maximum(q_try, lo, out=q_try), hi, out=q_try)
-            if max(map(abs, map(float.__sub__, q_try.tolist(), ql))) < cfg.step_tol_rad:
+            np.subtract(q, q_try, out=s)  # the step taken, q - q_try
+            if max(map(abs, s.tolist())) < cfg.step_tol_rad:
                 break
             iters += 1
             cost_try = self._evaluate(q_try, alt)
             if cost_try <= cost:
+                # Converged when the model is accurate on this step (actual and predicted
+                # decrease within 10 %) and its next step, from the model's gradient at q_try
+                # (g - H s, less components that push a joint at a bound further out), moves
+                # no joint by step_tol_rad: the check the next iteration would make, one
+                # evaluation early.
+                Hs = H.dot(s)
+                predicted = float(g.dot(s)) - 0.5 * float(s.dot(Hs))
+                actual = cost - cost_try
+                done = False
+                if abs(actual - predicted) <= 0.1 * actual:
+                    g1 = np.subtract(g, Hs, out=Hs)
+                    g1l, qt = g1.tolist(), q_try.tolist()
+                    for i in range(n):
+                        gi = g1l[i]
+                        if (qt[i] <= lo_l[i] and gi > 0.0) or (qt[i] >= hi_l[i] and gi < 0.0):
+                            g1[i] = 0.0
+                    s_next, _ = _dpotrs(chol, g1)
+                    done = 0.5 * float(g1.dot(s_next)) <= _COST_REL_TOL * cost_try
                 q, q_try = q_try, q
                 cur, alt = alt, cur
                 stalled = cost - cost_try <= _COST_REL_TOL * cost
                 cost = cost_try
                 lam = max(lam / 3.0, _LAMBDA_MIN)
-                if stalled:  # out-of-reach targets: the residual stays, stop polishing it
+                linearized = False
+                if stalled or done:
                     break
             else:
                 lam *= 10.0
@@ -612,24 +745,34 @@ class DexRetargeter:
         self._c0 = 0.5 * wp2 * float(d01 @ d01)
 
     def _evaluate(self, q: F64, slot: int) -> float:
-        """Tip errors, their Jacobian and the cost gradient factor at ``q`` into ``slot``.
+        """Tips, their Jacobians and the cost terms at ``q`` into ``slot``; returns the cost.
 
-        Writes ``_err[slot]`` (9,) = tips - targets (model frame, thumb, index, middle),
-        ``_jt[slot]`` (9, n) = d tips / dq and ``_we[slot]`` = W e + b; returns the cost.
+        Writes ``_tips[slot]`` (3, 3) (model frame, thumb, index, middle), ``_jc[slot]``
+        (18, n) = d tips / dq and the joint axes, and what :meth:`_residual` writes. The
+        kinematics depend on ``q`` only: they are kept with ``q`` for the next step, which
+        usually starts where this one ended (the previous result as warm start).
         """
         m, d = self._m, self._d
         pin.computeJointJacobians(m, d, q)
-        e3, jt = self._err3[slot], self._jt_rows[slot]
+        tips, jt, ja = self._tips[slot], self._jt_rows[slot], self._ja_rows[slot]
         for k, fid in enumerate(self._tip_fids):
-            e3[k] = _update_frame(m, d, fid).translation
-            jt[k][:] = _frame_jacobian(m, d, fid, _LWA)[:3]
-        e3 -= self._targets
+            tips[k] = _update_frame(m, d, fid).translation
+            J = _frame_jacobian(m, d, fid, _LWA)
+            jt[k][:] = J[:3]
+            ja[k][:] = J[3:]
+        self._kin_q[slot] = q.tolist()
+        return self._residual(slot)
+
+    def _residual(self, slot: int) -> float:
+        """From the kinematics in ``slot``: ``_err[slot]`` (9,) = tips - targets and
+        ``_we[slot]`` = W e + b (the cost gradient factor); returns the cost."""
         e = self._err[slot]
+        np.subtract(self._tips[slot], self._targets, out=self._err3[slot])
         We = self._we[slot]
         np.matmul(self._W, e, out=We)
         if self._beta == 0.0:  # b = 0, c0 = 0
             return 0.5 * float(e @ We)
-        cost = 0.5 * float(e @ We) + 0.5 * float(self._b @ e) + self._c0
+        cost = 0.5 * float(e @ We) + float(self._b @ e) + self._c0
         We += self._b
         return cost
 
