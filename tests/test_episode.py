@@ -205,7 +205,10 @@ def test_checked_in_episode_replays_exactly() -> None:
     files = sorted(DATA.glob("*.mcap"))
     assert files, "tests/data holds a recorded demo episode (tests/data/make_episode.py)"
     out = subprocess.run(
-        [sys.executable, "-m", "mirrorlimb.cli", "replay", str(files[0]), "--check"],
+        # 1e-6 rad absorbs last-bit differences of another CPU's BLAS; a real change in what
+        # the pipeline commands differs by far more (see test_replay_check_detects_a_difference)
+        [sys.executable, "-m", "mirrorlimb.cli", "replay", str(files[0]), "--check",
+         "--tolerance", "1e-6"],
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert out.returncode == 0, out.stdout + out.stderr
