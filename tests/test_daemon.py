@@ -231,3 +231,28 @@ async def test_viewer_without_display_says_so_and_runs_headless(
     finally:
         await d.shutdown()
     assert "--viewer: no display here" in out.getvalue()
+
+
+def test_control_loop_survives_a_failing_tick_and_logs_once(
+    g1: Robot, caplog: pytest.LogCaptureFixture
+) -> None:
+    from mirrorlimb.daemon import ControlLoop
+    from mirrorlimb.pipeline import Pipeline
+    from mirrorlimb.transport.streams import InputHub
+
+    p = Pipeline(config.load(), g1, InputHub())
+    calls = {"n": 0}
+
+    def broken_tick(t_ns: int, started_ns: int | None = None) -> Any:
+        calls["n"] += 1
+        raise RuntimeError("a bug")
+
+    p.tick = broken_tick  # type: ignore[method-assign]
+    loop = ControlLoop(p)
+    with caplog.at_level("WARNING"):
+        loop.start()
+        time.sleep(0.2)
+        loop.stop()
+    assert calls["n"] > 5 and loop.errors == calls["n"] and not loop.running
+    failures = [r for r in caplog.records if "control tick failed" in r.getMessage()]
+    assert 1 <= len(failures) <= 2

@@ -46,7 +46,7 @@ from mirrorlimb.record import Recorder
 from mirrorlimb.robots import Robot, load_robot
 from mirrorlimb.teleop import Event
 from mirrorlimb.transport import tls
-from mirrorlimb.transport.streams import InputHub
+from mirrorlimb.transport.streams import InputHub, RateLimitedLog
 from mirrorlimb.transport.udp import UdpHandReceiver
 from mirrorlimb.transport.web import WebServer
 
@@ -92,6 +92,7 @@ class ControlLoop:
         self.last_tick_ns = 0
         self._after_tick = after_tick
         self.lock = threading.Lock()  # held during a tick; status readers may take it briefly
+        self._error_log = RateLimitedLog(log)
 
     def start(self) -> None:
         if self._thread is not None:
@@ -133,7 +134,13 @@ class ControlLoop:
                     info = self.pipeline.tick(t_tick, started_ns=clock())
             except Exception:  # a bug must not kill the loop silently; hold and report
                 self.errors += 1
-                log.exception("control tick failed (tick %d)", self.ticks)
+                # the first failure with its traceback, then a count at most every 5 s
+                if self.errors == 1:
+                    log.exception("control tick failed (tick %d); the robot holds", self.ticks)
+                else:
+                    self._error_log.warning(
+                        "tick", now, "control tick failed again (%d failures)", self.errors
+                    )
                 next_ns += period
                 continue
             self.durations_ns.append(time.perf_counter_ns() - t0)
