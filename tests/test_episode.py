@@ -304,3 +304,23 @@ def test_sigint_finishes_the_open_episode(tmp_path: Path) -> None:
 def test_metadata_joint_names_are_a_json_list(episode: Path) -> None:
     names = json.loads(read_metadata(episode)["joint_names"])
     assert isinstance(names, list) and len(names) == 28 and names[0].endswith("_joint")
+
+
+async def test_unwritable_record_dir_is_a_clear_error_and_teleop_goes_on(
+    g1: Robot, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    blocker = tmp_path / "not-a-dir"
+    blocker.write_text("a file where the record directory should be")
+    d = Daemon(_cfg(blocker / "rec"), robot=g1, out=io.StringIO())
+    await d.start()
+    try:
+        with caplog.at_level("ERROR"):
+            await asyncio.to_thread(d._button_record, "start")  # the left controller's X
+        assert any("recording start failed" in r.getMessage() for r in caplog.records)
+        status = d.status()
+        assert status["recording"]["state"] == "error" and status["recording"]["error"]
+        ticks = d.control.ticks
+        await asyncio.sleep(0.2)
+        assert d.control.ticks > ticks and d.control.errors == 0
+    finally:
+        await d.shutdown()

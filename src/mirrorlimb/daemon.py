@@ -340,7 +340,18 @@ class Daemon:
             Event.RECORD_STOP: "stop",
             Event.RECORD_DISCARD: "discard",
         }[event]
-        loop.call_soon_threadsafe(lambda: loop.run_in_executor(None, self._record_action, action))
+        loop.call_soon_threadsafe(lambda: loop.run_in_executor(None, self._button_record, action))
+
+    def _button_record(self, action: str) -> None:
+        """A recording action from a controller button: failures are logged, never raised
+        (an unwritable record dir stops recording, not teleoperation)."""
+        try:
+            result = self._record_action(action)
+        except MirrorlimbError as exc:
+            log.error("recording %s failed: %s", action, exc)
+            return
+        if not result.get("ok"):
+            log.warning("recording %s: %s", action, result.get("error"))
 
     def _record_action(self, action: str) -> dict[str, Any]:
         rec = self.recorder
