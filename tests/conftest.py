@@ -8,6 +8,8 @@ from pathlib import Path
 
 import pytest
 
+from mirrorlimb.robots import Robot, load_robot
+
 
 @pytest.fixture(scope="session", autouse=True)
 def _private_data_dir(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
@@ -20,3 +22,9 @@ def _private_data_dir(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path
         os.environ.pop("MIRRORLIMB_DATA_DIR", None)
     else:
         os.environ["MIRRORLIMB_DATA_DIR"] = old
+
+
+@pytest.fixture(scope="session")
+def g1() -> Robot:
+    """The g1_dex robot, loaded once per session (modules may shadow it with their own)."""
+    return load_robot("g1_dex")

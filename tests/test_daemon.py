@@ -21,30 +21,17 @@ import pytest
 from mirrorlimb import config
 from mirrorlimb.daemon import Daemon
 from mirrorlimb.operator import ControllerOperator, ControllerState, webxr_delta
-from mirrorlimb.robots import Robot, load_robot
+from mirrorlimb.robots import Robot
 from mirrorlimb.synthetic_hand import PRESETS, SyntheticHandSender
+from support import loopback_overrides
 
 TOKEN = "daemon-test-token-0123"
 P0 = {"right": np.array([0.2, 1.0, -0.3]), "left": np.array([-0.2, 1.0, -0.3])}
 
 
-@pytest.fixture(scope="session")
-def g1() -> Robot:
-    return load_robot("g1_dex")
-
-
 @pytest.fixture
 async def daemon(g1: Robot, tmp_path: Path) -> AsyncIterator[Daemon]:
-    cfg = config.load(
-        overrides={
-            "server.host": "127.0.0.1",
-            "server.port": 0,
-            "udp.host": "127.0.0.1",
-            "udp.port": 0,
-            "server.token": TOKEN,
-            "record.dir": str(tmp_path / "rec"),
-        }
-    )
+    cfg = config.load(overrides=loopback_overrides(tmp_path / "rec", **{"server.token": TOKEN}))
     d = Daemon(cfg, robot=g1, out=io.StringIO())
     await d.start()
     try:
@@ -213,15 +200,7 @@ async def test_viewer_without_display_says_so_and_runs_headless(
 ) -> None:
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    cfg = config.load(
-        overrides={
-            "server.host": "127.0.0.1",
-            "server.port": 0,
-            "udp.host": "127.0.0.1",
-            "udp.port": 0,
-            "record.dir": str(tmp_path),
-        }
-    )
+    cfg = config.load(overrides=loopback_overrides(tmp_path))
     out = io.StringIO()
     d = Daemon(cfg, robot=g1, viewer=True, out=out)
     await d.start()

@@ -24,29 +24,16 @@ from mirrorlimb import cli, config, mcap_schemas
 from mirrorlimb.daemon import Daemon
 from mirrorlimb.record import EpisodeReader, Recorder, read_episode
 from mirrorlimb.replay import read_metadata, replay
-from mirrorlimb.robots import Robot, load_robot
+from mirrorlimb.robots import Robot
+from support import loopback_overrides
 
 DATA = Path(__file__).parent / "data"
 TOKEN = "episode-test-token-0123"
 
 
-@pytest.fixture(scope="module")
-def g1() -> Robot:
-    return load_robot("g1_dex")
-
-
 def _cfg(tmp: Path) -> config.Config:
-    return config.load(
-        overrides={
-            "server.host": "127.0.0.1",
-            "server.port": 0,
-            "udp.host": "127.0.0.1",
-            "udp.port": 0,
-            "server.token": TOKEN,
-            "record.dir": str(tmp),
-            "record.camera_rate_hz": 0.0,
-        }
-    )
+    extra = {"server.token": TOKEN, "record.camera_rate_hz": 0.0}
+    return config.load(overrides=loopback_overrides(tmp, **extra))
 
 
 async def _session(d: Daemon) -> None:

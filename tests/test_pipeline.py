@@ -6,20 +6,14 @@ import gc
 import tracemalloc
 
 import numpy as np
-import pytest
 
 from mirrorlimb import config
 from mirrorlimb.pipeline import Pipeline
-from mirrorlimb.robots import Robot, load_robot
+from mirrorlimb.robots import Robot
 from mirrorlimb.schema import Button, Handle, Pose
 from mirrorlimb.transport.streams import InputHub, Sample
 
 PERIOD_NS = 10_000_000
-
-
-@pytest.fixture(scope="module")
-def g1() -> Robot:
-    return load_robot("g1_dex")
 
 
 def _handle(side: str, pos: np.ndarray, squeeze: float, trigger: float = 0.0) -> Handle:
