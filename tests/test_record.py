@@ -16,7 +16,7 @@ import time
 from collections.abc import Callable, Iterator
 from functools import partial
 from pathlib import Path
-from typing import IO, Any, NamedTuple
+from typing import IO, Any
 
 import jsonschema  # type: ignore[import-untyped]
 import numpy as np
@@ -27,6 +27,7 @@ from mirrorlimb import cli
 from mirrorlimb import mcap_schemas as ms
 from mirrorlimb.config import RecordConfig
 from mirrorlimb.errors import RecordingError
+from mirrorlimb.ik import ArmSolution, IkResult
 from mirrorlimb.record import Recorder, image_bytes, read_episode, summarize
 from mirrorlimb.schema import Button, Hand, HandFrame, Handle, HandleFrame, Pose
 
@@ -100,24 +101,6 @@ def _gate(arm: str, failed: tuple[str, ...] = (), reason: str = "") -> dict[str,
     for layer in LAYERS:
         msg[f"{layer}_pass"] = layer not in failed
     return msg
-
-
-class FakeSolution(NamedTuple):
-    converged: bool
-    pos_err_m: float
-    rot_err_rad: float
-    iterations: int
-    restarted: bool
-    held: bool
-    solve_ns: int
-
-
-class FakeIkResult(NamedTuple):
-    """Same fields as ik.IkResult (whose module needs Pinocchio)."""
-
-    q_rad: np.ndarray
-    arms: dict[str, FakeSolution]
-    solve_ns: int
 
 
 def _one_of_each(t_ns: int) -> list[tuple[str, Any, dict[str, Any]]]:
@@ -261,9 +244,9 @@ def test_message_forms_nonfinite_and_unserialisable(rec: Recorder) -> None:
     arr = np.array([0.5, -0.5])
     assert rec.write("/state/joints", 1, {"position": arr, "velocity": [np.float32(2)]})
     assert rec.write("/metrics", 2, {"input_age_ms": float("nan"), "ok_ms": 1.0})
-    ik = FakeIkResult(
+    ik = IkResult(
         q_rad=np.array([0.25, np.inf]),
-        arms={"left": FakeSolution(False, math.inf, math.inf, 9, True, True, 1_400_000)},
+        arms={"left": ArmSolution(False, math.inf, math.inf, 9, True, True, 1_400_000)},
         solve_ns=1_500_000,
     )
     assert rec.write("/ik", 3, partial(ms.ik_message, ik))  # deferred builder

@@ -328,12 +328,7 @@ class _JointGate:
         self._phi_buf = np.zeros(n_phi)
         self._q_warm = _readonly(self._phi_exec)
         self._last_sample_ns: int | None = None
-        self._need_anchor = True
-        self._chain = 0
-        self._ik_rejects = 0
-        self._joint_ramp = False
-        self._ramping = False
-        self._pending = False
+        self._clear_episode()
         self._dt_s = 0.01
         self._clear_frame()
 
@@ -400,6 +395,10 @@ class _JointGate:
         self._phi_exec[:] = phi
         self._theta_ref[:] = np.nan_to_num(np.asarray(theta, dtype=np.float64))
         self._last_sample_ns = None
+        self._clear_episode()
+
+    def _clear_episode(self) -> None:
+        """Forget the recovery/ramp state: the next sample anchors afresh."""
         self._need_anchor = True
         self._chain = 0
         self._ik_rejects = 0
