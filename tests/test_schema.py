@@ -15,7 +15,7 @@ import pytest
 from mirrorlimb import schema
 from mirrorlimb.errors import ProtocolError
 
-DOCS = Path(__file__).resolve().parents[1] / "docs" / "schema"
+DOCS = Path(__file__).resolve().parents[1] / "src" / "mirrorlimb" / "schemas"
 HANDLE_SCHEMA = json.loads((DOCS / "handle-frame.schema.json").read_text())
 HAND_SCHEMA = json.loads((DOCS / "hand-frame.schema.json").read_text())
 

@@ -113,6 +113,14 @@ async def make_server(cert: tls.CertInfo, tmp_path: Path) -> AsyncIterator[MakeS
         await s.close()
 
 
+def recording_hub() -> tuple[InputHub, list[tuple[str, int, bytes | str]]]:
+    """A hub whose raw sink appends every recorded payload to the returned list."""
+    hub = InputHub()
+    raw: list[tuple[str, int, bytes | str]] = []
+    hub.raw_sink = lambda source, t, payload: raw.append((source, t, payload))
+    return hub, raw
+
+
 class Client:
     """A Socket.IO client trusting the test certificate, recording the roles it is told."""
 
@@ -184,9 +192,7 @@ async def test_foreign_origin_is_refused(
 async def test_valid_frames_reach_the_hub_in_the_robot_frame(
     make_server: MakeServer, clients: Callable[[], Client], tmp_path: Path
 ) -> None:
-    hub = InputHub()
-    raw: list[tuple[str, int, bytes | str]] = []
-    hub.raw_sink = lambda source, t, payload: raw.append((source, t, payload))
+    hub, raw = recording_hub()
     server = await make_server(hub)
     c = clients()
     await c.connect(server.port)
@@ -283,9 +289,7 @@ async def test_malformed_payloads_are_dropped_and_counted(
 async def test_second_client_observes_until_the_controller_leaves(
     make_server: MakeServer, clients: Callable[[], Client]
 ) -> None:
-    hub = InputHub()
-    raw: list[tuple[str, int, bytes | str]] = []
-    hub.raw_sink = lambda source, t, payload: raw.append((source, t, payload))
+    hub, raw = recording_hub()
     server = await make_server(hub)
     first, second = clients(), clients()
     await first.connect(server.port)
@@ -476,9 +480,7 @@ def test_url_brackets_ipv6(cert: tls.CertInfo) -> Iterator[None] | None:
 async def test_replaying_the_raw_payloads_reproduces_the_hub(
     make_server: MakeServer, clients: Callable[[], Client]
 ) -> None:
-    hub = InputHub()
-    raw: list[tuple[str, int, bytes | str]] = []
-    hub.raw_sink = lambda source, t, payload: raw.append((source, t, payload))
+    hub, raw = recording_hub()
     server = await make_server(hub)
     c = clients()
     await c.connect(server.port)

@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Mapping, Sequence
+from importlib import resources
 from typing import Any, Final
 
 JsonSchema = dict[str, Any]
@@ -104,87 +105,21 @@ RAW_INPUT: Final[JsonSchema] = {
     "required": ["source", "recv_ns", "encoding", "payload"],
     "additionalProperties": False,
 }
-_PAPER_POSE: Final[JsonSchema] = {
-    "type": "object",
-    "properties": {
-        "position": {"type": "array", "items": _NUM, "minItems": 3, "maxItems": 3},
-        "orientation": {"type": "array", "items": _NUM, "minItems": 4, "maxItems": 4},
-    },
-    "required": ["position", "orientation"],
-}
-HANDLE_FRAME: Final[JsonSchema] = {
-    "type": "object",
-    "title": "mirrorlimb.HandleFrame",
-    "description": "Controllers, paper Table 2 + seq, robot frame (m, quaternion xyzw).",
-    "properties": {
-        "timestamp": _INT,
-        "seq": _INT,
-        "data": {
-            "type": "array",
-            "items": {
-                "type": "object",
-                "properties": {
-                    "id": _STR,
-                    "handedness": {"type": "string", "enum": ["left", "right"]},
-                    "profiles": {"type": "array", "items": _STR},
-                    "buttons": {
-                        "type": "array",
-                        "items": {
-                            "type": "object",
-                            "properties": {
-                                "pressed": {"type": "boolean"},
-                                "touched": {"type": "boolean"},
-                                "value": _NUM,
-                            },
-                            "required": ["pressed", "touched", "value"],
-                        },
-                    },
-                    "axes": _NUMS,
-                    "pose": _PAPER_POSE,
-                    "targetRayPose": {"anyOf": [_PAPER_POSE, {"type": "null"}]},
-                },
-                "required": ["id", "handedness", "buttons", "axes", "pose"],
-            },
-        },
-    },
-    "required": ["timestamp", "seq", "data"],
-}
-HAND_FRAME: Final[JsonSchema] = {
-    "type": "object",
-    "title": "mirrorlimb.HandFrame",
-    "description": "Tracked hands, paper Table 1 + seq, 26 OpenXR joints, robot frame.",
-    "properties": {
-        "timestamp": _INT,
-        "seq": _INT,
-        "data": {
-            "type": "array",
-            "items": {
-                "type": "object",
-                "properties": {
-                    "id": _STR,
-                    "handedness": {"type": "string", "enum": ["left", "right"]},
-                    "pose": _PAPER_POSE,
-                    "joints": {
-                        "type": "array",
-                        "minItems": 26,
-                        "maxItems": 26,
-                        "items": {
-                            "type": "object",
-                            "properties": {
-                                "name": _STR,
-                                "position": _PAPER_POSE["properties"]["position"],
-                                "orientation": _PAPER_POSE["properties"]["orientation"],
-                            },
-                            "required": ["name", "position", "orientation"],
-                        },
-                    },
-                },
-                "required": ["id", "handedness", "pose", "joints"],
-            },
-        },
-    },
-    "required": ["timestamp", "seq", "data"],
-}
+
+
+def _packaged_schema(name: str) -> JsonSchema:
+    """A JSON Schema shipped in ``mirrorlimb/schemas/`` (one definition for the codec's
+    tests, the docs and the recordings)."""
+    text = resources.files("mirrorlimb.schemas").joinpath(name).read_text(encoding="utf-8")
+    doc: JsonSchema = json.loads(text)
+    doc.pop("$schema", None)  # schema_bytes adds it
+    return doc
+
+
+#: Paper Table 2 + seq (controllers), robot frame in recordings.
+HANDLE_FRAME: Final[JsonSchema] = _packaged_schema("handle-frame.schema.json")
+#: Paper Table 1 + seq (hands), 26 OpenXR joints in recordings.
+HAND_FRAME: Final[JsonSchema] = _packaged_schema("hand-frame.schema.json")
 _OPT_NUM: Final[JsonSchema] = {"type": ["number", "null"]}
 _OPT_BOOL: Final[JsonSchema] = {"type": ["boolean", "null"]}
 GATE: Final[JsonSchema] = {

@@ -1,0 +1,1 @@
+"""JSON Schemas of the paper's hand and controller frames (package data)."""
