@@ -37,8 +37,8 @@ both wrapped):
 - ``input_to_command_ms``: receive time of the newest fresh sample that drove the tick ->
   the moment the actuator targets were set (``sim.set_command``, wrapped to read the monotonic
   clock). ``input_to_command_pipeline_ms`` is the pipeline's own figure (receive -> the
-  tick's nominal grid time, what ``/metrics`` records; negative when the sample arrived after
-  the grid time but before the late tick took its input snapshot); ``grid_to_command_ms``:
+  tick's real start plus its stages before the command, what ``/metrics`` records; the two
+  agree to a few microseconds); ``grid_to_command_ms``:
   the tick's grid time -> the command (start lateness + the stages before the command).
 - ``real_time_factor``: simulated seconds / wall seconds over the window (capped at 1 by the
   loop, which skips ticks rather than catching up: ``overruns``); ``physics_headroom``: tick
@@ -260,8 +260,7 @@ class Probe:
         i2c = info.input_to_command_ns
         if i2c is not None:
             self.i2c_pipeline_ns.append(i2c)
-            recv_ns = info.t_ns - i2c
-            self.i2c_applied_ns.append(self._applied_ns - recv_ns)
+            self.i2c_applied_ns.append(self._applied_ns - info.input_recv_ns)
             self.grid_to_command_ns.append(self._applied_ns - info.t_ns)
 
     def reset(self) -> None:

@@ -311,3 +311,19 @@ async def test_unwritable_record_dir_is_a_clear_error_and_teleop_goes_on(
         assert d.control.ticks > ticks and d.control.errors == 0
     finally:
         await d.shutdown()
+
+
+@pytest.mark.parametrize("fraction", [1.0, 0.6, 0.2, 0.0])
+def test_replay_reader_matches_the_mcap_reader(tmp_path: Path, fraction: float) -> None:
+    """Replay's own record scanner yields what mcap's reader yields, whole or torn."""
+    from mirrorlimb.replay import _episode_messages
+
+    data = sorted(DATA.glob("*.mcap"))[0].read_bytes()
+    path = tmp_path / "cut.mcap"
+    path.write_bytes(data[: int(len(data) * fraction)])
+    topics = {"/command/joints", "/input/raw"}
+    ours = list(_episode_messages(path, topics))
+    theirs = [(t, n, bytes(d)) for t, n, d in EpisodeReader(path).messages(topics)]
+    assert ours == theirs
+    if fraction == 1.0:
+        assert len(ours) > 300

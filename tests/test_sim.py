@@ -119,11 +119,28 @@ def test_reset_restores_home_and_objects(sim: Sim) -> None:
     assert sim.q_rad(out) is out and np.allclose(out, q)
 
 
-def test_objects_rest_on_the_table(sim: Sim) -> None:
+def _awake(s: Sim, body: str) -> bool:
+    bid = mujoco.mj_name2id(s.model, mujoco.mjtObj.mjOBJ_BODY, body)
+    return bool(s.data.tree_awake[s.model.body_treeid[bid]])
+
+
+def test_objects_rest_on_the_table_then_sleep(sim: Sim) -> None:
     z0 = sim.body_position("can_blue")[2]
-    sim.step(500)
-    assert abs(sim.body_position("can_blue")[2] - z0) < 0.01  # it neither sinks nor flies
+    sim.step(20)
     assert ("can_blue", "table") in sim.contacts() or ("table", "can_blue") in sim.contacts()
+    sim.step(1000)
+    assert abs(sim.body_position("can_blue")[2] - z0) < 0.01  # it neither sinks nor flies
+    # at rest the objects sleep (no contacts computed); the actuated robot never does
+    assert not _awake(sim, "can_blue") and not sim.contacts()
+    assert _awake(sim, "left_hand_palm_link") and _awake(sim, "right_hand_palm_link")
+
+
+def test_objects_never_sleep_without_the_option() -> None:
+    s = Sim(load_robot("g1_dex", SimConfig(sleep=False)))
+    s.step(1000)
+    assert _awake(s, "can_blue")
+    assert any(set(c) == {"can_blue", "table"} for c in s.contacts())
+    s.close()
 
 
 @pytest.mark.parametrize("name", ["g1_dex", "panda"])
@@ -154,13 +171,14 @@ def _hand_object_contacts(s: Sim, side: str, obj: str) -> set[str]:
 
 def test_lowering_the_hand_touches_the_box(sim: Sim) -> None:
     r = sim.robot
-    sim.step(200)
+    sim.step(1000)
     assert not _hand_object_contacts(sim, "left", "box_red")  # clear of it at home
+    assert not _awake(sim, "box_red")  # asleep on the table: the hand must wake it
     q = r.q_home_rad.copy()
     q[r.indices(["left_shoulder_pitch_joint"])] += 0.15  # lower the arm onto the box
     sim.set_command(q)
     sim.step(500)
-    assert _hand_object_contacts(sim, "left", "box_red")
+    assert _hand_object_contacts(sim, "left", "box_red") and _awake(sim, "box_red")
     assert not _hand_object_contacts(sim, "right", "box_red")
 
 

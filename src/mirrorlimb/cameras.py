@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import os
 import threading
 import time
 from collections import deque
@@ -35,6 +34,7 @@ import numpy as np
 import simplejpeg
 from numpy.typing import NDArray
 
+from mirrorlimb import priority
 from mirrorlimb.config import RecordConfig
 from mirrorlimb.errors import ConfigError
 from mirrorlimb.sim import _ensure_headless_gl
@@ -74,17 +74,6 @@ def default_renderer(model: mujoco.MjModel, height: int, width: int) -> Renderer
 #: threads, created with the renderer on this thread, inherit it, so the control thread wins
 #: the CPU whenever it is runnable.
 CAMERA_THREAD_NICE: Final = 10
-
-
-def _lower_thread_priority() -> None:
-    """Lower the calling thread's CPU priority to :data:`CAMERA_THREAD_NICE` (best effort)."""
-    try:
-        tid = threading.get_native_id()
-        now = os.getpriority(os.PRIO_PROCESS, tid)
-        if now < CAMERA_THREAD_NICE:
-            os.setpriority(os.PRIO_PROCESS, tid, CAMERA_THREAD_NICE)
-    except (AttributeError, OSError) as exc:  # not Linux, or not permitted: render anyway
-        log.debug("cameras: cannot lower the thread priority: %s", exc)
 
 
 def _percentiles_ms(values_ns: Sequence[int]) -> dict[str, float]:
@@ -330,7 +319,7 @@ class CameraRig:
     # -- camera thread --------------------------------------------------------------------------
 
     def _run(self) -> None:
-        _lower_thread_priority()
+        priority.lower_current_thread(CAMERA_THREAD_NICE)
         try:
             renderer = self._factory(self.model, self.height_px, self.width_px)
         except Exception as exc:

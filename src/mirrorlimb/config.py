@@ -109,6 +109,15 @@ class ControlConfig:
     stale_timeout_ms: float = _f(
         150.0, lo=10.0, hi=5000.0, doc="an input stream older than this holds the robot"
     )
+    thread_priority: str = _f(
+        "auto",
+        choices=("auto", "realtime", "normal"),
+        doc="control thread scheduling: auto = real-time FIFO where allowed, else nice -10, "
+        "else normal; realtime = FIFO or refuse to start; normal = leave it",
+    )
+    realtime_priority: int = _f(
+        10, lo=1, hi=99, doc="SCHED_FIFO priority of the control thread (auto, realtime)"
+    )
 
 
 @dataclass(frozen=True)
@@ -267,6 +276,11 @@ class SimConfig:
     decimate_faces: int = _f(2000, lo=100, hi=1_000_000, doc="target faces per mesh")
     arm_self_collision: bool = _f(False, doc="arms collide with the torso")
     mesh_cache_dir: str = _f("", doc="decimated-mesh cache directory ('' = per-user cache)")
+    sleep: bool = _f(
+        True,
+        doc="objects at rest sleep (MuJoCo island sleeping; they wake when touched); "
+        "robots never sleep",
+    )
 
 
 @dataclass(frozen=True)

@@ -37,10 +37,10 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from mirrorlimb import __version__, config
+from mirrorlimb import __version__, config, priority
 from mirrorlimb.cameras import CameraRig
 from mirrorlimb.config import Config
-from mirrorlimb.errors import MirrorlimbError
+from mirrorlimb.errors import ConfigError, MirrorlimbError
 from mirrorlimb.pipeline import STAGES, Pipeline, TickInfo
 from mirrorlimb.record import Recorder
 from mirrorlimb.robots import Robot, load_robot
@@ -76,8 +76,15 @@ class ControlLoop:
         clock_ns: Callable[[], int] = time.monotonic_ns,
         window: int = 1000,
         after_tick: Callable[[TickInfo], None] | None = None,
+        thread_priority: str = "normal",
+        realtime_priority: int = 10,
     ) -> None:
         self.pipeline = pipeline
+        self.thread_priority = thread_priority
+        self.realtime_priority = realtime_priority
+        self.priority = "not started"  # what the thread got (priority.raise_current_thread)
+        self._priority_error: BaseException | None = None
+        self._started = threading.Event()
         self._clock_ns = clock_ns
         self.period_ns = pipeline.period_ns
         self._stop = threading.Event()
@@ -95,10 +102,16 @@ class ControlLoop:
         self._error_log = RateLimitedLog(log)
 
     def start(self) -> None:
+        """Start the thread (idempotent); raises :class:`ConfigError` when the thread
+        priority asked for cannot be had (``control.thread_priority = "realtime"``)."""
         if self._thread is not None:
             return
         self._thread = threading.Thread(target=self._run, name="control", daemon=True)
         self._thread.start()
+        self._started.wait(5.0)
+        if self._priority_error is not None:
+            self._thread.join(1.0)
+            raise self._priority_error
 
     def stop(self, timeout_s: float = 5.0) -> None:
         """Stop after the current tick (idempotent)."""
@@ -113,6 +126,17 @@ class ControlLoop:
         return t is not None and t.is_alive()
 
     def _run(self) -> None:
+        try:
+            self.priority = priority.raise_current_thread(
+                self.thread_priority, self.realtime_priority
+            )
+        except ConfigError as exc:
+            self._priority_error = exc
+            self._started.set()
+            return
+        self._started.set()
+        if self.priority != "normal":
+            log.info("control thread scheduling: %s", self.priority)
         clock = self._clock_ns
         period = self.period_ns
         self.start_ns = next_ns = clock()
@@ -161,6 +185,7 @@ class ControlLoop:
         return {
             "rate_hz": round(self.ticks / elapsed, 2) if elapsed > 0 else 0.0,
             "target_rate_hz": 1e9 / self.period_ns,
+            "thread_priority": self.priority,
             "ticks": self.ticks,
             "overruns": self.overruns,
             "errors": self.errors,
@@ -208,7 +233,12 @@ class Daemon:
         self.hub.raw_sink = self.recorder.raw_sink
         self.pipeline.recorder = self.recorder
         self.cameras = CameraRig(self.pipeline.sim.model, cfg.record, self.recorder.write_image)
-        self.control = ControlLoop(self.pipeline, after_tick=self._after_tick)
+        self.control = ControlLoop(
+            self.pipeline,
+            after_tick=self._after_tick,
+            thread_priority=cfg.control.thread_priority,
+            realtime_priority=cfg.control.realtime_priority,
+        )
         self.web: WebServer | None = None
         self.udp: UdpHandReceiver | None = None
         self.cert: tls.CertInfo | None = None
@@ -275,6 +305,7 @@ class Daemon:
             f"UDP hand stream on port {self.udp.port}"
             + (" (legacy RealMirror packets accepted)" if self.cfg.udp.legacy else ""),
             f"episodes go to {Path(self.cfg.record.dir).resolve()}",
+            f"control loop {1e9 / self.control.period_ns:g} Hz, thread {self.control.priority}",
         ]
         print("\n".join(lines), file=self.out, flush=True)
 

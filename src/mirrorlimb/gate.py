@@ -137,6 +137,8 @@ NUM_HAND_THETA = NUM_FLEXION_ANGLES + 3
 _CHAIN_A: NDArray[np.intp] = np.array([c[j] for c in FINGER_CHAINS for j in range(len(c) - 2)])
 _CHAIN_B: NDArray[np.intp] = np.array([c[j + 1] for c in FINGER_CHAINS for j in range(len(c) - 2)])
 _CHAIN_C: NDArray[np.intp] = np.array([c[j + 2] for c in FINGER_CHAINS for j in range(len(c) - 2)])
+#: A, B, C of every angle in one index: one gather instead of three.
+_CHAIN_ABC: NDArray[np.intp] = np.concatenate([_CHAIN_A, _CHAIN_B, _CHAIN_C])
 
 
 def hand_theta(joint_positions_m: F64, wrist_quat_xyzw: F64, out: F64 | None = None) -> F64:
@@ -149,17 +151,19 @@ def hand_theta(joint_positions_m: F64, wrist_quat_xyzw: F64, out: F64 | None = N
     """
     if out is None:
         out = np.empty(NUM_HAND_THETA)
-    p = np.asarray(joint_positions_m, dtype=np.float64)
-    b1 = p[_CHAIN_B] - p[_CHAIN_A]
-    b2 = p[_CHAIN_C] - p[_CHAIN_B]
-    cross = np.linalg.norm(_cross_rows(b1, b2), axis=1)
-    dot = np.einsum("ij,ij->i", b1, b2)
-    ang = np.arctan2(cross, dot)
-    degenerate = (np.einsum("ij,ij->i", b1, b1) == 0.0) | (np.einsum("ij,ij->i", b2, b2) == 0.0)
-    ang[degenerate] = NAN
-    out[:NUM_FLEXION_ANGLES] = ang
-    q = np.asarray(wrist_quat_xyzw, dtype=np.float64)
-    out[NUM_FLEXION_ANGLES:] = _rotvec(q)
+    n = NUM_FLEXION_ANGLES
+    abc = np.asarray(joint_positions_m, dtype=np.float64).take(_CHAIN_ABC, axis=0)
+    abc = abc.reshape(3, n, 3)
+    bones = abc[1:] - abc[:2]  # (2, n, 3): the bone into each joint and the one out of it
+    b1, b2 = bones[0], bones[1]
+    cross = _cross_rows(b1, b2)
+    ang = np.arctan2(
+        np.sqrt(np.einsum("ij,ij->i", cross, cross)), np.einsum("ij,ij->i", b1, b2), out=out[:n]
+    )
+    sq = np.einsum("kij,kij->ki", bones, bones)
+    if not sq.all():
+        ang[(sq == 0.0).any(axis=0)] = NAN
+    out[n:] = _rotvec(np.asarray(wrist_quat_xyzw, dtype=np.float64))
     return out
 
 

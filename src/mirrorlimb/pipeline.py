@@ -73,6 +73,7 @@ class TickInfo:
     ik: IkResult | None = None
     events: list[Event] = field(default_factory=list)
     input_to_command_ns: int | None = None
+    input_recv_ns: int | None = None  # receive time of the newest fresh sample this tick used
     nonfinite_blocked: int = 0
     engage: dict[str, bool] = field(default_factory=dict)
 
@@ -242,6 +243,7 @@ class Pipeline:
         info.events.clear()
         info.ik = None
         info.input_to_command_ns = None
+        info.input_recv_ns = None
         info.engage.clear()
         while self._engage_requests:
             arm_name, on = self._engage_requests.popleft()
@@ -337,6 +339,7 @@ class Pipeline:
             # (the control loop passes it; replay runs on the scheduled time) plus its work
             start = t_ns if started_ns is None else started_ns
             info.input_to_command_ns = start + (t6 - t0) - newest_recv
+            info.input_recv_ns = newest_recv
         self.sim.step(self.n_substeps)
         t7 = time.perf_counter_ns()
         stage["physics"] = t7 - t6

@@ -43,7 +43,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.well_known import MessageEncoding, SchemaEncoding
 from mcap.writer import CompressionType, IndexType, Writer
 
-from mirrorlimb import mcap_schemas
+from mirrorlimb import mcap_schemas, priority
 from mirrorlimb.config import RecordConfig
 from mirrorlimb.errors import RecordingError
 from mirrorlimb.schema import HandFrame, HandleFrame, encode_hand_frame, encode_handle_frame
@@ -526,6 +526,8 @@ class Recorder:
         return cid
 
     def _run(self, ep: _Episode, q: deque[tuple[str, int, int, Any, Any]]) -> None:
+        # below the control thread and the event loop: the queue absorbs the wait
+        priority.lower_current_thread()
         max_age_s = self.cfg.chunk_max_age_s
         chunk_limit = self.cfg.chunk_bytes
         busy_since_ns = time.perf_counter_ns()

@@ -22,10 +22,12 @@ from __future__ import annotations
 import base64
 import json
 import math
+import mmap
 import struct
 import tempfile
 import time
 import tomllib
+import zlib
 from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -33,9 +35,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import zstandard
 from mcap.opcode import Opcode
-from mcap.records import Channel, Chunk, Footer, Message
-from mcap.stream_reader import StreamReader, get_chunk_data_stream
 
 from mirrorlimb import __version__, config
 from mirrorlimb.errors import RecordingError
@@ -111,37 +112,72 @@ def read_metadata(path: str | Path) -> dict[str, str]:
 _U8_U64 = struct.Struct("<BQ")
 _CHANNEL_HEAD = struct.Struct("<HHI")  # id, schema id, topic length
 _MESSAGE_HEAD = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+_CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size and CRC, compression len
+_MAGIC = b"\x89MCAP0\r\n"
+
+
+def _decompress(compression: str, data: bytes, size: int) -> bytes:
+    if compression == "zstd":
+        return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+    if compression == "":
+        return data
+    if compression == "lz4":
+        import lz4.frame  # type: ignore[import-untyped]  # mcap needs it; MirrorLimb writes zstd
+
+        return bytes(lz4.frame.decompress(data))
+    raise ValueError(f"unknown chunk compression {compression!r}")
 
 
 def _episode_messages(path: Path, topics: set[str]) -> Iterator[tuple[str, int, bytes]]:
     """``(topic, log_time_ns, data)`` of ``topics`` in file order, stopping quietly at a torn
-    tail: what ``EpisodeReader.messages`` yields, with the records inside each chunk parsed
-    by ``struct`` in one pass instead of one stream read per field (most of a replay's
-    reading time). Decompression and the chunk CRC check are mcap's own."""
+    tail: what ``EpisodeReader.messages`` yields, read straight from a memory map with
+    ``struct`` (the MCAP record framing: opcode u8, length u64, body) instead of mcap's
+    stream reader, which parses every record field by field and was most of a replay's
+    reading time. Chunks are decompressed whole and their CRC checked."""
     channels: dict[int, str] = {}
     with open(path, "rb") as f:
-        records = StreamReader(f, emit_chunks=True, record_size_limit=1 << 31).records
-        while True:
-            try:
-                record = next(records)
-                if isinstance(record, Chunk):
-                    stream, size = get_chunk_data_stream(record, validate_crc=True)
-                    inner = _chunk_messages(stream.read(size), channels, topics)
-                else:
-                    inner = []
-            except StopIteration:
-                return
-            except Exception:
-                return  # a torn tail (EndOfFile, struct.error, CRC, zstd): the rest is intact
-            if isinstance(record, Channel):
-                channels[record.id] = record.topic
-            elif isinstance(record, Message):
-                topic = channels.get(record.channel_id)
+        try:
+            mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+        except ValueError:  # an empty file
+            return
+    with mm:
+        end = len(mm)
+        if mm[: len(_MAGIC)] != _MAGIC:
+            return
+        pos = len(_MAGIC)
+        while pos + 9 <= end:
+            opcode, length = _U8_U64.unpack_from(mm, pos)
+            body = pos + 9
+            pos = body + length
+            if pos > end:
+                return  # a torn tail: everything before it is intact
+            if opcode == Opcode.CHUNK:
+                try:
+                    _, _, size, crc, n = _CHUNK_HEAD.unpack_from(mm, body)
+                    at = body + _CHUNK_HEAD.size
+                    compression = mm[at : at + n].decode()
+                    (n_records,) = struct.unpack_from("<Q", mm, at + n)
+                    start = at + n + 8
+                    if start + n_records > pos:
+                        return
+                    data = _decompress(compression, mm[start : start + n_records], size)
+                    if len(data) != size or (crc and zlib.crc32(data) != crc):
+                        return
+                    inner = _chunk_messages(data, channels, topics)
+                except (ValueError, struct.error, zstandard.ZstdError):
+                    return
+                yield from inner
+            elif opcode == Opcode.MESSAGE:
+                channel_id, _, log_time, _ = _MESSAGE_HEAD.unpack_from(mm, body)
+                topic = channels.get(channel_id)
                 if topic is not None and topic in topics:
-                    yield topic, record.log_time, record.data
-            elif isinstance(record, Footer):
+                    yield topic, log_time, mm[body + _MESSAGE_HEAD.size : pos]
+            elif opcode == Opcode.CHANNEL:
+                channel_id, _, n = _CHANNEL_HEAD.unpack_from(mm, body)
+                at = body + _CHANNEL_HEAD.size
+                channels[channel_id] = mm[at : at + n].decode()
+            elif opcode in (Opcode.FOOTER, Opcode.DATA_END):
                 return
-            yield from inner
 
 
 def _chunk_messages(

@@ -644,6 +644,11 @@ class Robot:
         spec.modelname = self.name
         spec.option.timestep = d.physics_dt_s
         spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+        if self.sim_cfg.sleep:
+            # resting objects drop out of collision and the solver until something touches
+            # them (~35 % of a step with three objects on the table); actuated trees, the
+            # robot's, never sleep
+            spec.option.enableflags |= int(mujoco.mjtEnableBit.mjENBL_SLEEP)
         spec.compiler.autolimits = True
         root_body = spec.worldbody.first_body()
         root_body.pos = d.base_pos_m

@@ -611,10 +611,13 @@ def _reject_constant(name: str) -> Any:
 # encoding
 
 
-def _r(values: F64, decimals: int | None) -> list[float]:
-    if decimals is None:
-        return [float(v) for v in values]
-    return [round(float(v), decimals) for v in values]
+def _r(values: F64, decimals: int | None) -> Any:
+    """``values`` as (nested) lists of Python floats, rounded to ``decimals`` if given (the
+    nearest double to the rounded decimal, as ``round``; ties may go either way)."""
+    a = np.asarray(values, dtype=np.float64)
+    if decimals is not None:
+        a = np.round(a, decimals)
+    return a.tolist()
 
 
 def encode_pose(pose: Pose, decimals: int | None = None) -> dict[str, Any]:
@@ -660,12 +663,13 @@ def encode_hand_frame(frame: HandFrame, decimals: int | None = None) -> dict[str
                 "handedness": h.handedness,
                 "pose": encode_pose(h.pose, decimals),
                 "joints": [
-                    {
-                        "name": OPENXR_JOINT_NAMES[k],
-                        "position": _r(h.joint_positions[k], decimals),
-                        "orientation": _r(h.joint_orientations_xyzw[k], decimals),
-                    }
-                    for k in range(NUM_JOINTS)
+                    {"name": name, "position": p, "orientation": q}
+                    for name, p, q in zip(
+                        OPENXR_JOINT_NAMES,
+                        _r(h.joint_positions, decimals),
+                        _r(h.joint_orientations_xyzw, decimals),
+                        strict=True,
+                    )
                 ],
             }
             for h in frame.data

@@ -1,0 +1,125 @@
+"""Thread scheduling: the control thread's priority, background threads' nice values."""
+
+from __future__ import annotations
+
+import os
+import sys
+import threading
+from collections.abc import Callable
+from typing import Any
+
+import pytest
+
+from mirrorlimb import priority
+from mirrorlimb.errors import ConfigError
+
+linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="per-thread Linux")
+
+
+def _in_thread(fn: Callable[[], Any]) -> Any:
+    """Run ``fn`` on a fresh thread (scheduling changes die with it) and return its result."""
+    out: dict[str, Any] = {}
+
+    def run() -> None:
+        try:
+            out["value"] = fn()
+        except BaseException as exc:  # re-raised in the caller
+            out["error"] = exc
+
+    t = threading.Thread(target=run)
+    t.start()
+    t.join(10.0)
+    if "error" in out:
+        raise out["error"]
+    return out["value"]
+
+
+def _may_use_fifo() -> bool:
+    def probe() -> bool:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+        except (OSError, AttributeError):
+            return False
+        return True
+
+    return bool(_in_thread(probe))
+
+
+def test_normal_changes_nothing() -> None:
+    def run() -> tuple[str, str]:
+        return priority.raise_current_thread("normal", 10), priority.describe_current_thread()
+
+    got, now = _in_thread(run)
+    assert got == "normal" and now == "normal"
+
+
+def test_unknown_mode_is_refused() -> None:
+    with pytest.raises(ConfigError, match="auto, realtime, normal"):
+        priority.raise_current_thread("fast", 10)
+
+
+@linux_only
+def test_auto_takes_the_best_it_may_and_says_so() -> None:
+    def run() -> tuple[str, str]:
+        return priority.raise_current_thread("auto", 12), priority.describe_current_thread()
+
+    got, now = _in_thread(run)
+    assert got == now
+    if _may_use_fifo():
+        assert got == "SCHED_FIFO 12"
+    else:
+        assert got in ("nice -10", "normal")
+    # the caller's thread is untouched
+    assert priority.describe_current_thread() == "normal"
+
+
+@linux_only
+def test_realtime_refused_is_a_clear_error(monkeypatch: pytest.MonkeyPatch) -> None:
+    # The OS refusal is faked: as root (CI) the real call always succeeds.
+    def refuse(*_: Any) -> None:
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    with pytest.raises(ConfigError, match="CAP_SYS_NICE") as info:
+        _in_thread(lambda: priority.raise_current_thread("realtime", 10))
+    assert "auto" in str(info.value)
+    # auto falls back instead of failing
+    got = _in_thread(lambda: priority.raise_current_thread("auto", 10))
+    assert got in ("nice -10", "normal")
+
+
+@linux_only
+def test_background_threads_lower_themselves() -> None:
+    def run() -> tuple[bool, int]:
+        ok = priority.lower_current_thread(7)
+        return ok, os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+
+    ok, nice = _in_thread(run)
+    assert ok and nice >= 7
+    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) < 7
+
+
+@linux_only
+def test_control_loop_reports_and_refuses(monkeypatch: pytest.MonkeyPatch, g1: Any) -> None:
+    from mirrorlimb import config
+    from mirrorlimb.daemon import ControlLoop
+    from mirrorlimb.pipeline import Pipeline
+    from mirrorlimb.transport.streams import InputHub
+
+    cfg = config.from_dict({})
+    loop = ControlLoop(Pipeline(cfg, g1, InputHub()), thread_priority="auto")
+    loop.start()
+    try:
+        assert loop.priority != "not started"
+        assert loop.snapshot(0)["thread_priority"] == loop.priority
+    finally:
+        loop.stop()
+
+    def refuse(*_: Any) -> None:
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    strict = ControlLoop(Pipeline(cfg, g1, InputHub()), thread_priority="realtime")
+    with pytest.raises(ConfigError, match="realtime"):
+        strict.start()
+    assert not strict.running
