@@ -287,6 +287,7 @@ def _ms(values: list[int] | np.ndarray) -> dict[str, float]:
     return {
         "min": round(float(a.min()), 3),
         "p50": round(float(np.percentile(a, 50)), 3),
+        "p95": round(float(np.percentile(a, 95)), 3),
         "p99": round(float(np.percentile(a, 99)), 3),
         "max": round(float(a.max()), 3),
         "n": int(a.size),

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import sys
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -123,3 +124,56 @@ def test_control_loop_reports_and_refuses(monkeypatch: pytest.MonkeyPatch, g1: A
     with pytest.raises(ConfigError, match="realtime"):
         strict.start()
     assert not strict.running
+
+
+def _waiter(pacer: priority.TickPacer, need_ns: int) -> tuple[threading.Thread, threading.Event]:
+    done = threading.Event()
+
+    def run() -> None:
+        pacer.wait_for_room(need_ns)
+        done.set()
+
+    t = threading.Thread(target=run)
+    t.start()
+    return t, done
+
+
+def test_pacer_without_a_loop_never_waits() -> None:
+    pacer = priority.TickPacer()
+    pacer.wait_for_room(10**9)  # no tick scheduled: returns at once
+    pacer.tick_finished(time.monotonic_ns() + 10**9)
+    pacer.stopped()
+    pacer.wait_for_room(10**9)
+    assert pacer.waits == 0
+
+
+def test_pacer_holds_background_work_through_a_tick() -> None:
+    pacer = priority.TickPacer()
+    pacer.MAX_WAIT_S = 5.0
+    pacer.tick_finished(time.monotonic_ns() + 10**9)  # next tick far away: room
+    pacer.wait_for_room(1_000_000)
+    assert pacer.waits == 0
+    pacer.tick_started()
+    t, done = _waiter(pacer, 300_000)
+    assert not done.wait(0.05)  # a tick is running: the worker waits
+    pacer.tick_finished(time.monotonic_ns() + 10**9)
+    t.join(5.0)
+    assert done.is_set() and pacer.waits == 1
+
+
+def test_pacer_lets_a_due_tick_run_first() -> None:
+    pacer = priority.TickPacer()
+    pacer.MAX_WAIT_S = 5.0
+    pacer.tick_finished(time.monotonic_ns() + 200_000_000)  # due in 0.2 s
+    t, done = _waiter(pacer, 10**9)  # needs 1 s of room: not before that tick
+    assert not done.wait(0.05)
+    pacer.tick_started()
+    assert not done.wait(0.05)
+    pacer.tick_finished(time.monotonic_ns() + 5 * 10**9)
+    t.join(5.0)
+    assert done.is_set()
+    # an overdue tick (a loop behind or gone) is not waited for
+    pacer.tick_finished(time.monotonic_ns() - 10_000_000)
+    before = pacer.waits
+    pacer.wait_for_room(1_000_000)
+    assert pacer.waits == before

@@ -121,6 +121,7 @@ class CameraRig:
     ) -> None:
         self.model = model
         self.config = config
+        self.cpus: frozenset[int] | None = None  # the render thread's CPUs (None: inherited)
         self._sink = sink
         self._factory = renderer_factory
         available = tuple(
@@ -320,6 +321,8 @@ class CameraRig:
 
     def _run(self) -> None:
         priority.lower_current_thread(CAMERA_THREAD_NICE)
+        if self.cpus:
+            priority.set_current_thread_cpus(self.cpus)
         try:
             renderer = self._factory(self.model, self.height_px, self.width_px)
         except Exception as exc:

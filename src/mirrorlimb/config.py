@@ -118,6 +118,11 @@ class ControlConfig:
     realtime_priority: int = _f(
         10, lo=1, hi=99, doc="SCHED_FIFO priority of the control thread (auto, realtime)"
     )
+    isolate_cpu: bool = _f(
+        True,
+        doc="with two or more CPUs, the control thread runs alone on the last one and the "
+        "daemon's other threads (event loop, recorder) on the rest",
+    )
 
 
 @dataclass(frozen=True)

@@ -194,12 +194,14 @@ def handle_theta(quat_xyzw: F64, axes: F64, out: F64 | None = None) -> F64:
 
 
 def _rotvec(q: F64) -> F64:
-    n = float(np.linalg.norm(q))
+    """Rotation vector (3,) rad of quaternion ``q`` (4,) xyzw, any norm; NaN if degenerate."""
+    x, y, z, w = q.tolist()
+    n = math.sqrt(x * x + y * y + z * z + w * w)
     if not (n > 0.0) or not math.isfinite(n):
         return np.full(3, NAN)
-    x, y, z, w = (float(v) / n for v in q)
     if w < 0.0:
-        x, y, z, w = -x, -y, -z, -w
+        n = -n
+    x, y, z, w = x / n, y / n, z / n, w / n
     s = math.sqrt(x * x + y * y + z * z)
     k = 2.0 if s < 1e-12 else 2.0 * math.atan2(s, w) / s
     return np.array([x * k, y * k, z * k])

@@ -261,7 +261,8 @@ class Pipeline:
             arm.new_handle = arm.new_hand = None
             handle, handle_fresh = self._take(snap.handle.get(side), arm, "handle", t_ns)
             hand, hand_fresh = self._take(snap.hand.get(side), arm, "hand", t_ns)
-            self._wrist_fk(arm)
+            if not arm.teleop.intent.engaged:  # the wrist pose is only read to engage
+                self._wrist_fk(arm)
             intent = arm.teleop.step(
                 t_ns, handle, hand, handle_fresh, hand_fresh, arm.wrist_pos, arm.wrist_quat
             )
@@ -358,7 +359,8 @@ class Pipeline:
         return info
 
     def _wrist_fk(self, arm: _Arm) -> None:
-        """The commanded wrist pose (FK of ``q_cmd``), recomputed only when the arm moved."""
+        """The commanded wrist pose (FK of ``q_cmd``), where an engage anchors the target;
+        recomputed only when the arm moved."""
         q_arm = self.q_cmd[arm.idx].tolist()
         if q_arm != arm.fk_q:  # lists: NaN never equal, as np.array_equal
             arm.wrist_pos, arm.wrist_quat = self.ik.fk(self.q_cmd, arm.side)

@@ -17,6 +17,7 @@ from __future__ import annotations
 import logging
 import os
 import threading
+import time
 
 from .errors import ConfigError
 
@@ -84,6 +85,34 @@ def lower_current_thread(nice: int = BACKGROUND_NICE) -> bool:
         return False
 
 
+def split_cpus() -> tuple[int | None, frozenset[int]]:
+    """(the CPU for the control thread, the CPUs for every other thread) when the calling
+    thread may run on two or more CPUs: the highest-numbered one for control, the rest for
+    the others; (None, all of them) otherwise or where affinity is unknown (not Linux)."""
+    getaff = getattr(os, "sched_getaffinity", None)
+    if getaff is None:
+        return None, frozenset()
+    cpus = frozenset(getaff(0))
+    if len(cpus) < 2:
+        return None, cpus
+    control = max(cpus)
+    return control, cpus - {control}
+
+
+def set_current_thread_cpus(cpus: frozenset[int] | set[int]) -> bool:
+    """Restrict the calling thread (and threads it starts later) to ``cpus``; False where
+    that is not possible (not Linux, an empty or foreign set)."""
+    setaff = getattr(os, "sched_setaffinity", None)
+    if setaff is None or not cpus:
+        return False
+    try:
+        setaff(0, cpus)
+    except OSError as exc:
+        log.debug("could not set the CPU affinity to %s: %s", sorted(cpus), exc)
+        return False
+    return True
+
+
 def describe_current_thread() -> str:
     """The calling thread's scheduling, in :func:`raise_current_thread`'s words."""
     getsched = getattr(os, "sched_getscheduler", None)
@@ -101,3 +130,75 @@ def _thread_id() -> int | None:
     if not hasattr(os, "setpriority") or not os.path.isdir("/proc/self/task"):
         return None
     return threading.get_native_id()
+
+
+class TickPacer:
+    """Tells background threads when the control tick is about to run, so they stay off the
+    GIL then: Python runs one thread at a time, and a writer thread in the middle of encoding
+    a message when a tick wakes delays that tick by up to the writer's next pause.
+
+    The control loop calls :meth:`tick_started` and :meth:`tick_finished` (with the time of
+    the next tick); a background thread calls :meth:`wait_for_room` before a piece of work
+    that holds the GIL for up to ``need_ns``. All times are ``time.monotonic_ns``.
+    """
+
+    #: The longest a background thread waits (a stopped or stalled loop never blocks it).
+    MAX_WAIT_S = 0.02
+    #: A tick this late is not waited for (the loop is behind, stopping or stopped).
+    LATE_NS = 1_000_000
+    #: What :meth:`delay_ns` expects a tick to take (asyncio sleeps past its end).
+    TICK_GUESS_NS = 1_500_000
+
+    def __init__(self) -> None:
+        self._idle = threading.Event()
+        self._idle.set()
+        self._next_tick_ns = 0  # 0: no tick scheduled (no loop): never wait
+        self.waits = 0  # how often a background thread waited for a tick
+
+    def tick_started(self) -> None:
+        self._idle.clear()
+
+    def tick_finished(self, next_tick_ns: int) -> None:
+        self._next_tick_ns = next_tick_ns
+        self._idle.set()
+
+    def stopped(self) -> None:
+        """The loop ended: nothing to wait for any more."""
+        self._next_tick_ns = 0
+        self._idle.set()
+
+    def delay_ns(self, need_ns: int) -> int:
+        """For asyncio code, which must not block: 0 when there is room for ``need_ns`` of
+        work now, else how long to sleep before asking again."""
+        nxt = self._next_tick_ns
+        if not nxt:
+            return 0
+        now = time.monotonic_ns()
+        if self._idle.is_set():
+            if now + need_ns < nxt or now > nxt + self.LATE_NS:
+                return 0
+            return nxt - now + self.TICK_GUESS_NS
+        return self.TICK_GUESS_NS
+
+    def wait_for_room(self, need_ns: int) -> None:
+        """Return when a tick is neither running nor due within ``need_ns`` (or after
+        ``MAX_WAIT_S`` in all)."""
+        waited = False
+        deadline = time.monotonic_ns() + int(self.MAX_WAIT_S * 1e9)
+        while True:
+            nxt = self._next_tick_ns
+            now = time.monotonic_ns()
+            if not nxt or now >= deadline:
+                break
+            if self._idle.is_set():
+                if now + need_ns < nxt:
+                    break  # room before the next tick
+                if now > nxt + self.LATE_NS:
+                    break  # overdue: the loop is behind or gone; do not wait on it
+                waited = True
+                time.sleep(max(nxt - now, 50_000) / 1e9)  # until it starts
+                continue
+            waited = True
+            self._idle.wait((deadline - now) / 1e9)  # until it ends
+        if waited:
+            self.waits += 1

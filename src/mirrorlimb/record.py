@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import IO, Any, Final, TypeGuard
 
 import numpy as np
+import orjson
 from mcap.exceptions import McapError
 from mcap.records import Channel, Chunk, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader, breakup_chunk
@@ -60,6 +61,11 @@ _COMPRESSION: Final[Mapping[str, CompressionType]] = {
 }
 _POLL_S: Final = 0.002  # writer thread idle poll; bounds the delay of a wake-up
 _YIELD_EVERY_NS: Final = 200_000  # writer thread releases the GIL this often while busy
+# With a pacer (the daemon's control loop), work starts only with this much room before the
+# next tick: one message (the largest, a hand frame, takes ~60 us), closing a chunk (~1 ms:
+# mcap writes its message indexes in Python).
+_MESSAGE_GIL_NS: Final = 300_000
+_CHUNK_GIL_NS: Final = 2_000_000
 _MAX_TIME_NS: Final = 1 << 63
 _RECORD_OVERHEAD_BYTES: Final = 31  # MCAP message record header (opcode, length, fields)
 
@@ -94,20 +100,27 @@ def _json_default(obj: Any) -> Any:
     raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
 
 
-_ENCODER = json.JSONEncoder(separators=(",", ":"), allow_nan=False, default=_json_default)
+_ORJSON_OPTIONS: Final = orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS
 
 
-def _nonfinite_to_none(obj: Any) -> Any:
-    """A copy of a JSON-ready tree with NaN/inf floats (and numpy values) made JSON-valid."""
+def _has_nonfinite(obj: Any) -> bool:
+    """Whether a JSON-ready tree holds a NaN or infinity (which JSON writes as null)."""
     if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
+        return not math.isfinite(obj)
     if isinstance(obj, dict):
-        return {k: _nonfinite_to_none(v) for k, v in obj.items()}
+        return any(_has_nonfinite(v) for v in obj.values())
     if isinstance(obj, (list, tuple)):
-        return [_nonfinite_to_none(v) for v in obj]
-    if isinstance(obj, (np.ndarray, np.generic)):
-        return _nonfinite_to_none(obj.tolist())
-    return obj
+        try:  # a list of numbers: one C-level sum says "all finite" almost always
+            if math.isfinite(sum(obj)):
+                return False
+        except TypeError:
+            pass
+        return any(_has_nonfinite(v) for v in obj)
+    if isinstance(obj, np.ndarray):
+        return obj.dtype.kind in "fc" and not bool(np.isfinite(obj).all())
+    if isinstance(obj, np.floating):
+        return not math.isfinite(float(obj))
+    return False
 
 
 def _message_object(kind: int, log_time_ns: int, a: Any, b: Any) -> Any:
@@ -139,12 +152,17 @@ def _message_object(kind: int, log_time_ns: int, a: Any, b: Any) -> Any:
 
 
 def _encode(kind: int, log_time_ns: int, a: Any, b: Any) -> tuple[bytes, bool]:
-    """JSON bytes of one queue item, and whether non-finite numbers were turned into null."""
+    """JSON bytes of one queue item, and whether non-finite numbers were turned into null.
+
+    orjson (~8x the standard library's speed on float-heavy messages, the writer thread's main
+    cost) writes NaN and infinity as null; only a message that has a null at all is searched
+    for them, to count it. Decoded input (frames, raw payloads) is finite by construction.
+    """
     msg = _message_object(kind, log_time_ns, a, b)
-    try:
-        return _ENCODER.encode(msg).encode(), False
-    except ValueError:  # NaN or infinity, which JSON cannot hold
-        return _ENCODER.encode(_nonfinite_to_none(msg)).encode(), True
+    data = orjson.dumps(msg, default=_json_default, option=_ORJSON_OPTIONS)
+    if kind != _DICT or isinstance(a, (HandleFrame, HandFrame)) or b"null" not in data:
+        return data, False
+    return data, _has_nonfinite(msg)
 
 
 def episode_name(robot: str, wall_ns: int, index: int) -> str:
@@ -211,6 +229,8 @@ class Recorder:
         self.version = version
         self.extra_metadata = dict(extra_metadata or {})
         self._opener: Opener = opener or _open_exclusive
+        #: set by the daemon: the writer thread then keeps off the GIL around control ticks
+        self.pacer: priority.TickPacer | None = None
         self._queue: deque[tuple[str, int, int, Any, Any]] = deque()
         self._queue_size = cfg.queue_size
         self._known_topics = frozenset(mcap_schemas.TOPIC_SCHEMAS)
@@ -546,10 +566,15 @@ class Recorder:
                 depth = len(q) + 1
                 if depth > self._max_queue_depth:
                     self._max_queue_depth = depth
+                pacer = self.pacer
+                if pacer is not None:
+                    pacer.wait_for_room(_MESSAGE_GIL_NS)
                 self._add(ep, item)
                 if ep.chunk_bytes >= chunk_limit or (
                     ep.chunk_bytes and time.monotonic() - ep.chunk_opened_s >= max_age_s
                 ):
+                    if pacer is not None:
+                        pacer.wait_for_room(_CHUNK_GIL_NS)
                     self._close_chunk(ep)
                 now_ns = time.perf_counter_ns()
                 if now_ns - busy_since_ns > _YIELD_EVERY_NS:

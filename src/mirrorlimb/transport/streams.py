@@ -177,12 +177,16 @@ def write_json_atomic(path: str | Path, obj: Any) -> None:
 
     Readers see the old file or the new one, never a partial write.
     """
+    # one dumps and one write: json.dump would write many small pieces under the GIL
+    write_bytes_atomic(path, json.dumps(obj, separators=(",", ":")).encode())
+
+
+def write_bytes_atomic(path: str | Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` via a temp file in the same directory and a rename."""
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", dir=target.parent)
     try:
-        # one dumps and one write: json.dump would write many small pieces under the GIL
-        data = json.dumps(obj, separators=(",", ":")).encode()
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
         os.replace(tmp, target)

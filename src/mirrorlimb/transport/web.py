@@ -46,12 +46,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import orjson
 import socketio
 from aiohttp import web
 
 from mirrorlimb import frames, schema
 from mirrorlimb.config import ServerConfig
 from mirrorlimb.errors import MirrorlimbError, ProtocolError
+from mirrorlimb.priority import TickPacer
 from mirrorlimb.transport import tls
 from mirrorlimb.transport.streams import (
     NS_PER_S,
@@ -60,7 +62,7 @@ from mirrorlimb.transport.streams import (
     LatestSlot,
     RateLimitedLog,
     Sample,
-    write_json_atomic,
+    write_bytes_atomic,
 )
 
 log = logging.getLogger(__name__)
@@ -175,6 +177,8 @@ class WebServer:
         self._rlog = RateLimitedLog(log)
         self._runner: web.AppRunner | None = None
         self._latest_task: asyncio.Task[None] | None = None
+        #: set by the daemon: periodic work here waits for room between control ticks
+        self.pacer: TickPacer | None = None
         self._closed = False
         # Last sender timestamp (Unix ms) per stream, for the latest-frame documents.
         self._last_timestamp_ms = {STREAM_HANDLE: 0, STREAM_HAND: 0}
@@ -444,6 +448,18 @@ class WebServer:
     def _versions(self, slots: Mapping[str, LatestSlot[Any]]) -> tuple[int, ...]:
         return tuple(slots[side].get_versioned()[0] for side in SIDES)
 
+    async def _pace(self, need_ns: int = 200_000) -> None:
+        """Sleep until a control tick is neither running nor due within ``need_ns`` (at most
+        a few tries): this work holds the GIL, which the tick would wait for."""
+        pacer = self.pacer
+        if pacer is None:
+            return
+        for _ in range(3):
+            d = pacer.delay_ns(need_ns)
+            if d <= 0:
+                return
+            await asyncio.sleep(d / 1e9)
+
     async def _latest_writer(self) -> None:
         period_s = 1.0 / self.cfg.latest_file_hz
         seen_handle = self._versions(self.hub.handle)
@@ -456,15 +472,19 @@ class WebServer:
                 v = self._versions(self.hub.handle)
                 if v != seen_handle:
                     seen_handle = v
+                    await self._pace()
                     doc = self.latest_handle_document()
                     if doc is not None:
-                        await asyncio.to_thread(write_json_atomic, handle_path, doc)
+                        data = orjson.dumps(doc)
+                        await asyncio.to_thread(write_bytes_atomic, handle_path, data)
                 v = self._versions(self.hub.hand)
                 if v != seen_hand:
                     seen_hand = v
+                    await self._pace()
                     doc = self.latest_hand_document()
                     if doc is not None:
-                        await asyncio.to_thread(write_json_atomic, hand_path, doc)
+                        data = orjson.dumps(doc)
+                        await asyncio.to_thread(write_bytes_atomic, hand_path, data)
             except OSError as exc:
                 self._rlog.warning(
                     "latest_file", self._clock_ns(), "cannot write latest files: %s", exc
