@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import orjson
 import zstandard
 from mcap.opcode import Opcode
 
@@ -226,7 +227,7 @@ class _TwoTopics:
                 return None
             self._queues[got[0]].append((got[1], got[2]))
         t_ns, data = queue.popleft()
-        return t_ns, json.loads(data)
+        return t_ns, orjson.loads(data)
 
 
 def _ingest(hub: InputHub, source: str, payload: bytes | str, recv_ns: int, max_bytes: int) -> None:

@@ -24,6 +24,7 @@ from itertools import chain
 from typing import Any, TypeGuard
 
 import numpy as np
+import orjson
 
 from mirrorlimb.errors import ProtocolError
 from mirrorlimb.rotations import F64
@@ -597,6 +598,13 @@ def parse_json(payload: str | bytes, max_bytes: int = 1 << 20) -> Any:
     """Parse a JSON payload; raises ProtocolError('bad_json' / 'too_large')."""
     if len(payload) > max_bytes:
         raise _fail("too_large", f"payload of {len(payload)} bytes exceeds {max_bytes}")
+    try:
+        return orjson.loads(payload)  # ~4x the standard parser on good input
+    except orjson.JSONDecodeError:
+        pass
+    # What orjson refuses, the standard parser judges, so the verdicts stay its own (an
+    # overflowing 1e999 is a number, infinite, dropped as non-finite; a 70-bit integer is
+    # an integer); NaN and Infinity are not JSON.
     try:
         return json.loads(payload, parse_constant=_reject_constant)
     except (ValueError, RecursionError) as exc:
