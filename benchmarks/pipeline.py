@@ -152,8 +152,9 @@ async def _client(mode: str, port: int, udp_port: int, cafile: str, duration_s: 
         from mirrorlimb.synthetic_hand import SyntheticHandSender
 
         sender = SyntheticHandSender(
-            "127.0.0.1", udp_port, token=TOKEN, rate_hz=60.0, script=_hand_script()
-        )
+            "127.0.0.1", udp_port, token=TOKEN, rate_hz=60.0, script=_hand_script(),
+            period_s=PERIOD_S,
+        )  # fmt: skip
         await sender.start()
         try:
             await asyncio.sleep(duration_s)
@@ -194,6 +195,7 @@ class Probe:
         self.hand_retarget_ticks = 0
         self.control_cpu_s = 0.0  # time.thread_time() of the control thread, last tick
         self.profile: cProfile.Profile | None = None  # set: profile the control thread
+        self.client_pid = 0  # the operator process, for its CPU time
         self._profiling = False
         self._fd = -1
         self._last = (0, 0, 0)  # wall, cpu, run-queue wait of the last tick (ns)
@@ -367,6 +369,7 @@ async def _window(d: Any, probe: Probe, duration_s: float) -> dict[str, Any]:
     wall0 = time.perf_counter()
     proc0, loop0, ctl0 = time.process_time(), time.thread_time(), probe.control_cpu_s
     threads0 = _thread_cpu_s()
+    operator0 = _process_cpu_s(probe.client_pid) if probe.client_pid else 0.0
     sim0 = sim.time_s
     probe.active = True
     await asyncio.sleep(duration_s)
@@ -374,6 +377,7 @@ async def _window(d: Any, probe: Probe, duration_s: float) -> dict[str, Any]:
     wall1 = time.perf_counter()
     proc1, loop1, ctl1 = time.process_time(), time.thread_time(), probe.control_cpu_s
     threads1 = _thread_cpu_s()
+    operator1 = _process_cpu_s(probe.client_pid) if probe.client_pid else 0.0
     sim1 = sim.time_s
     stop.set()
     await lag_task
@@ -428,10 +432,22 @@ async def _window(d: Any, probe: Probe, duration_s: float) -> dict[str, Any]:
                 for k, v in sorted(threads1.items())
                 if v - threads0.get(k, 0.0) > 0
             },
+            # the operator process (another core's load on this machine; a headset in use)
+            "operator_process": round(100.0 * (operator1 - operator0) / wall, 1),
         },
         "gc_pauses": gcw.summary(),
         "gate": _diff_counts(counts0, _gate_counts(d)),
     }
+
+
+def _process_cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) of process ``pid`` (``/proc``), 0.0 if unknown."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def _thread_cpu_s() -> dict[str, float]:
@@ -500,6 +516,7 @@ async def run_phase(
             [sys.executable, __file__, "--client", mode, str(d.web.port), str(d.udp.port),
              str(d.cert.path), str(client_s)],
         )  # fmt: skip
+        probe.client_pid = client.pid
         arms = list(d.pipeline.arms)
         if mode == "hand":
             await _wait_for(

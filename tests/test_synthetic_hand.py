@@ -20,6 +20,7 @@ from mirrorlimb.synthetic_hand import (
     HandShape,
     SyntheticHandSender,
     bone_lengths_m,
+    cycling_script,
     hand_joints,
     interpolate,
 )
@@ -153,6 +154,24 @@ def test_sender_packets_are_deterministic_and_sequenced() -> None:
     assert s.packets(1.0, 5) != first  # sequence numbers moved on
     with pytest.raises(ValueError):
         SyntheticHandSender()  # MirrorLimb packets need a token
+
+
+def test_periodic_sender_reuses_one_period_of_hands() -> None:
+    calls: list[float] = []
+    base = cycling_script(2.0)
+
+    def script(t_s: float) -> dict[str, tuple[HandShape, np.ndarray, np.ndarray]]:
+        calls.append(t_s)
+        return base(t_s)
+
+    cached = SyntheticHandSender(token="t", rate_hz=50.0, script=script, period_s=2.0)
+    plain = SyntheticHandSender(token="t", rate_hz=50.0, script=base)
+    # on the send grid the cache changes nothing; a period later the same hands come back
+    for k in (0, 1, 37):
+        assert cached.packets(k / 50.0, 9) == plain.packets(k / 50.0, 9)
+    n = len(calls)
+    assert cached.packets(2.0 + 37 / 50.0, 9) == plain.packets(37 / 50.0, 9)
+    assert len(calls) == n  # from the cache: the script was not evaluated again
 
 
 async def test_sender_drives_a_receiver_over_udp() -> None:

@@ -309,7 +309,9 @@ class SyntheticHandSender:
     the robot frame to Unity's frame (``frames.robot_to_unity_*``), and sends one packet per
     hand: the MirrorLimb packet keyed by ``token`` or, with ``legacy=True``, RealMirror's
     unauthenticated 729-byte packet. Sequence numbers count up per hand from 0; sender
-    timestamps come from ``clock_ns`` (monotonic ns).
+    timestamps come from ``clock_ns`` (monotonic ns). ``period_s``: the script repeats with
+    this period; its hands are then computed once per send slot and reused (benchmarks use
+    it so that the sender costs little CPU beside the daemon it drives).
     """
 
     def __init__(
@@ -322,6 +324,7 @@ class SyntheticHandSender:
         rate_hz: float = 60.0,
         script: HandScript | None = None,
         clock_ns: Callable[[], int] = time.monotonic_ns,
+        period_s: float | None = None,
     ) -> None:
         if not legacy and not token:
             raise ValueError("a token is needed for MirrorLimb packets (or use legacy=True)")
@@ -332,6 +335,11 @@ class SyntheticHandSender:
         self._legacy = legacy
         self._period_ns = int(1e9 / rate_hz)
         self._script = script or cycling_script()
+        # A periodic script is sampled once per send slot of one period and the hands reused:
+        # each packet then costs its encoding only (the sender stays light beside a daemon).
+        self._slots = 0 if period_s is None else max(1, round(period_s * rate_hz))
+        self._rate_hz = rate_hz
+        self._cache: dict[int, list[tuple[int, F64, F64]]] = {}
         self._clock_ns = clock_ns
         self._seq = {"left": 0, "right": 0}
         self._sock: socket.socket | None = None
@@ -342,11 +350,8 @@ class SyntheticHandSender:
     def packets(self, t_s: float, sender_ns: int) -> list[bytes]:
         """The packets of one tick at script time ``t_s`` (s), stamped ``sender_ns``; no I/O."""
         out = []
-        for side, (shape, pos_m, quat_xyzw) in self._script(t_s).items():
-            p_robot, q_robot = hand_joints(side, shape, pos_m, quat_xyzw)
-            p_unity = frames.robot_to_unity_position(p_robot)
-            q_unity = frames.robot_to_unity_quat(q_robot)
-            hand_id = 0 if side == "left" else 1
+        for hand_id, p_unity, q_unity in self._hands(t_s):
+            side = "left" if hand_id == 0 else "right"
             if self._legacy:
                 out.append(hand_packet.encode_legacy(hand_id, p_unity, q_unity))
             else:
@@ -357,6 +362,29 @@ class SyntheticHandSender:
                         hand_id, seq, sender_ns, p_unity, q_unity, hand_packet.ALL_VALID, self._key
                     )
                 )
+        return out
+
+    def _hands(self, t_s: float) -> list[tuple[int, F64, F64]]:
+        """(hand id, Unity positions (26, 3), quaternions (26, 4)) of the script at ``t_s``."""
+        if self._slots:
+            k = round(t_s * self._rate_hz) % self._slots
+            hands = self._cache.get(k)
+            if hands is None:
+                hands = self._cache[k] = self._evaluate(k / self._rate_hz)
+            return hands
+        return self._evaluate(t_s)
+
+    def _evaluate(self, t_s: float) -> list[tuple[int, F64, F64]]:
+        out = []
+        for side, (shape, pos_m, quat_xyzw) in self._script(t_s).items():
+            p_robot, q_robot = hand_joints(side, shape, pos_m, quat_xyzw)
+            out.append(
+                (
+                    0 if side == "left" else 1,
+                    frames.robot_to_unity_position(p_robot),
+                    frames.robot_to_unity_quat(q_robot),
+                )
+            )
         return out
 
     async def start(self) -> None:
