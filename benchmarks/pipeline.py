@@ -52,6 +52,10 @@ both wrapped):
 - ``gc_pauses``: Python garbage-collector runs by generation and the longest (all threads
   stop while one collects).
 
+``offline_reference_hand``: the hand phase's work ticked back to back in this process with no
+daemon (same packets, simulated time): the code's own cost on this machine at this moment, to
+read the live windows against (a shared VM's speed drifts by tens of percent between runs).
+
 ``--profile`` runs cProfile on the control thread during each phase's first window and prints
 the top functions to stderr (that window's timings then include the profiler's overhead).
 """
@@ -636,6 +640,41 @@ def _commit() -> str | None:
     return (head + ("+dirty" if dirty else "")) or None
 
 
+def _reference(robot: Any, n_ticks: int) -> dict[str, Any]:
+    """The hand phase's work with no daemon around it: a Pipeline ticked back to back on
+    simulated time, fed the same UDP hand packets (60 Hz, both arms engaged). Its cost is the
+    code's own on this machine at this moment (a shared VM's speed drifts by tens of percent
+    between runs); the live windows add waking from sleep, other threads and the GIL."""
+    from mirrorlimb import config
+    from mirrorlimb.pipeline import STAGES, Pipeline
+    from mirrorlimb.synthetic_hand import SyntheticHandSender
+    from mirrorlimb.transport.streams import InputHub
+    from mirrorlimb.transport.udp import UdpHandReceiver
+
+    cfg = config.replace(config.from_dict({}), teleop__mode_left="hand", teleop__mode_right="hand")
+    hub = InputHub()
+    pipe = Pipeline(cfg, robot, hub)
+    udp = UdpHandReceiver(cfg.udp, hub, token="")
+    sender = SyntheticHandSender(token=TOKEN, rate_hz=60.0, script=_hand_script())
+    for side in pipe.arms:
+        pipe.request_engage(side, True)
+    excl: list[int] = []
+    period = pipe.period_ns
+    t0 = next_pkt = 10**12
+    for i in range(n_ticks + 100):
+        t = t0 + i * period
+        while next_pkt <= t:
+            for pkt in sender.packets((next_pkt - t0) / 1e9, next_pkt):
+                udp.replay_datagram(pkt, next_pkt)
+            next_pkt += 16_666_667
+        info = pipe.tick(t)
+        if i >= 100:  # past the engage ramps
+            excl.append(sum(v for k, v in info.stage_ns.items() if k != "physics"))
+    pipe.sim.close()
+    assert set(STAGES) >= set(info.stage_ns)
+    return {"ticks": n_ticks, "tick_excl_physics_ms": _ms(excl)}
+
+
 async def main_async(quick: bool, robot_name: str, profile: bool = False) -> dict[str, Any]:
     from mirrorlimb.robots import load_robot
 
@@ -646,6 +685,7 @@ async def main_async(quick: bool, robot_name: str, profile: bool = False) -> dic
     robot = load_robot(robot_name)
     load_s = time.perf_counter() - t0
     phases: dict[str, Any] = {}
+    reference = _reference(robot, 500 if quick else 2000)
     try:
         for mode in ("handle", "hand"):
             phases[mode] = await run_phase(
@@ -660,6 +700,7 @@ async def main_async(quick: bool, robot_name: str, profile: bool = False) -> dic
         "robot": robot_name,
         "commit": _commit(),
         "rate_hz": RATE_HZ,
+        "offline_reference_hand": reference,
         "machine": {
             "cpus": os.cpu_count(),
             "python": platform.python_version(),
