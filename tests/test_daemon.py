@@ -235,3 +235,29 @@ def test_control_loop_survives_a_failing_tick_and_logs_once(
     assert calls["n"] > 5 and loop.errors == calls["n"] and not loop.running
     failures = [r for r in caplog.records if "control tick failed" in r.getMessage()]
     assert 1 <= len(failures) <= 2
+
+
+@pytest.mark.parametrize("isolate", [True, False])
+async def test_control_thread_cpu_isolation_and_restore(
+    g1: Robot, tmp_path: Path, isolate: bool
+) -> None:
+    before = os.sched_getaffinity(0)
+    if isolate and len(before) < 2:
+        pytest.skip("isolation needs two or more CPUs")
+    overrides = loopback_overrides(tmp_path / "rec", **{"control.isolate_cpu": isolate})
+    d = Daemon(config.load(overrides=overrides), robot=g1, out=io.StringIO())
+    await d.start()
+    try:
+        control = d.status()["control"]
+        assert control["thread_priority"] != "not started"
+        thread = d.control._thread
+        assert thread is not None and thread.native_id is not None
+        if isolate:
+            assert control["cpu"] == max(before)
+            assert os.sched_getaffinity(thread.native_id) == {max(before)}
+            assert os.sched_getaffinity(0) == before - {max(before)}  # this (event loop) thread
+        else:
+            assert control["cpu"] is None and os.sched_getaffinity(0) == before
+    finally:
+        await d.shutdown()
+    assert os.sched_getaffinity(0) == before  # the caller's CPUs come back
