@@ -75,6 +75,16 @@ def test_auto_takes_the_best_it_may_and_says_so() -> None:
 
 
 @linux_only
+def test_auto_never_takes_fifo_on_a_shared_only_cpu() -> None:
+    def run() -> tuple[str, str]:
+        got = priority.raise_current_thread("auto", 10, fifo_safe=False)
+        return got, priority.describe_current_thread()
+
+    got, now = _in_thread(run)
+    assert got == now and got in ("nice -10", "normal")
+
+
+@linux_only
 def test_realtime_refused_is_a_clear_error(monkeypatch: pytest.MonkeyPatch) -> None:
     # The OS refusal is faked: as root (CI) the real call always succeeds.
     def refuse(*_: Any) -> None:

@@ -130,9 +130,12 @@ class ControlLoop:
         return t is not None and t.is_alive()
 
     def _run(self) -> None:
+        # FIFO only with a CPU of its own or another CPU left for the rest of the daemon
+        getaff = getattr(os, "sched_getaffinity", None)
+        fifo_safe = self.cpu is not None or (getaff is not None and len(getaff(0)) >= 2)
         try:
             self.priority = priority.raise_current_thread(
-                self.thread_priority, self.realtime_priority
+                self.thread_priority, self.realtime_priority, fifo_safe=fifo_safe
             )
         except ConfigError as exc:
             self._priority_error = exc

@@ -31,12 +31,15 @@ CONTROL_NICE = -10
 BACKGROUND_NICE = 5
 
 
-def raise_current_thread(mode: str, rt_priority: int) -> str:
+def raise_current_thread(mode: str, rt_priority: int, *, fifo_safe: bool = True) -> str:
     """Give the calling thread the control priority ``mode`` asks for; returns what it got.
 
-    ``auto``: SCHED_FIFO at ``rt_priority`` if allowed, else nice ``CONTROL_NICE``, else
-    unchanged. ``realtime``: SCHED_FIFO or :class:`ConfigError` saying why. ``normal``: no
-    change. The result reads e.g. ``"SCHED_FIFO 10"``, ``"nice -10"``, ``"normal"``.
+    ``auto``: SCHED_FIFO at ``rt_priority`` if allowed and ``fifo_safe``, else nice
+    ``CONTROL_NICE``, else unchanged. ``fifo_safe`` is False where the thread shares its only
+    CPU with everything else: a FIFO thread that fell behind would then starve the event loop
+    (the kernel leaves others only 5 %). ``realtime``: SCHED_FIFO or :class:`ConfigError`
+    saying why. ``normal``: no change. The result reads e.g. ``"SCHED_FIFO 10"``,
+    ``"nice -10"``, ``"normal"``.
     """
     if mode not in PRIORITY_MODES:
         raise ConfigError(
@@ -45,6 +48,8 @@ def raise_current_thread(mode: str, rt_priority: int) -> str:
     if mode == "normal":
         return "normal"
     setsched = getattr(os, "sched_setscheduler", None)
+    if mode == "auto" and not fifo_safe:
+        setsched = None
     if setsched is not None and hasattr(os, "SCHED_FIFO"):
         try:
             setsched(0, os.SCHED_FIFO, os.sched_param(rt_priority))
