@@ -753,13 +753,17 @@ class DexRetargeter:
         usually starts where this one ended (the previous result as warm start).
         """
         m, d = self._m, self._d
+        f0, f1, f2 = self._tip_fids
         pin.computeJointJacobians(m, d, q)
-        tips, jt, ja = self._tips[slot], self._jt_rows[slot], self._ja_rows[slot]
-        for k, fid in enumerate(self._tip_fids):
-            tips[k] = _update_frame(m, d, fid).translation
-            J = _frame_jacobian(m, d, fid, _LWA)
-            jt[k][:] = J[:3]
-            ja[k][:] = J[3:]
+        tips = self._tips[slot]
+        # unrolled, and the six row blocks in one copy: half the cost of a loop of slices
+        tips[0] = _update_frame(m, d, f0).translation
+        tips[1] = _update_frame(m, d, f1).translation
+        tips[2] = _update_frame(m, d, f2).translation
+        J0 = _frame_jacobian(m, d, f0, _LWA)
+        J1 = _frame_jacobian(m, d, f1, _LWA)
+        J2 = _frame_jacobian(m, d, f2, _LWA)
+        np.concatenate((J0[:3], J1[:3], J2[:3], J0[3:], J1[3:], J2[3:]), out=self._jc[slot])
         self._kin_q[slot] = q.tolist()
         return self._residual(slot)
 
