@@ -261,3 +261,22 @@ async def test_control_thread_cpu_isolation_and_restore(
     finally:
         await d.shutdown()
     assert os.sched_getaffinity(0) == before  # the caller's CPUs come back
+
+
+async def test_failed_start_gives_the_cpus_back(g1: Robot, tmp_path: Path) -> None:
+    import socket
+
+    from mirrorlimb.errors import MirrorlimbError
+
+    before = os.sched_getaffinity(0)
+    busy = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    busy.bind(("127.0.0.1", 0))
+    try:
+        overrides = loopback_overrides(tmp_path / "rec", **{"udp.port": busy.getsockname()[1]})
+        d = Daemon(config.load(overrides=overrides), robot=g1, out=io.StringIO())
+        with pytest.raises(MirrorlimbError, match="cannot listen on UDP"):
+            await d.start()
+        assert os.sched_getaffinity(0) == before
+        await d.shutdown()
+    finally:
+        busy.close()

@@ -146,6 +146,12 @@ class ControlLoop:
         self._started.set()
         if self.priority != "normal" or self.cpu is not None:
             log.info("control thread: %s, CPU %s", self.priority, self.cpu)
+        try:
+            self._loop()
+        finally:
+            self.pacer.stopped()  # however the loop ends, nobody waits on its ticks any more
+
+    def _loop(self) -> None:
         clock = self._clock_ns
         period = self.period_ns
         self.start_ns = next_ns = clock()
@@ -193,7 +199,6 @@ class ControlLoop:
             next_ns += period
             if self._pace:
                 self.pacer.tick_finished(next_ns)
-        self.pacer.stopped()
 
     def snapshot(self, now_ns: int) -> dict[str, Any]:
         d = np.array(self.durations_ns, dtype=np.float64) / 1e6
@@ -276,8 +281,15 @@ class Daemon:
         self._loop = asyncio.get_running_loop()
         if self._stop is None:
             self._stop = asyncio.Event()
-        cfg = self.cfg
         self._isolate_control_cpu()
+        try:
+            await self._start()
+        except BaseException:
+            self._restore_cpus()  # a failed start leaves the caller's thread as it found it
+            raise
+
+    async def _start(self) -> None:
+        cfg = self.cfg
         self.cert = await asyncio.to_thread(
             tls.resolve_certificate, cfg.server.cert_file, cfg.server.key_file
         )
@@ -396,7 +408,11 @@ class Daemon:
         self.recorder.close()
         self._close_viewer()
         self.pipeline.sim.close()
-        if self._cpus_before is not None:  # the caller's thread gets its CPUs back
+        self._restore_cpus()
+
+    def _restore_cpus(self) -> None:
+        """Give this (the caller's) thread back the CPUs it had before start (idempotent)."""
+        if self._cpus_before is not None:
             priority.set_current_thread_cpus(self._cpus_before)
             self._cpus_before = None
 
