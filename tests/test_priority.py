@@ -174,7 +174,7 @@ def test_pacer_holds_background_work_through_a_tick() -> None:
 def test_pacer_lets_a_due_tick_run_first() -> None:
     pacer = priority.TickPacer()
     pacer.MAX_WAIT_S = 5.0
-    pacer.tick_finished(time.monotonic_ns() + 200_000_000)  # due in 0.2 s
+    pacer.tick_finished(time.monotonic_ns() + 500_000_000)  # due in 0.5 s
     t, done = _waiter(pacer, 10**9)  # needs 1 s of room: not before that tick
     assert not done.wait(0.05)
     pacer.tick_started()
