@@ -37,20 +37,15 @@ from mirrorlimb.config import ServerConfig
 from mirrorlimb.schema import WEBXR_JOINT_NAMES
 from mirrorlimb.transport import tls
 from mirrorlimb.transport.streams import InputHub
-from mirrorlimb.transport.web import CLIENT_DIR, EVENT_HAND, EVENT_HANDLE, WebServer
+from mirrorlimb.transport.web import (
+    CLIENT_DIR,
+    EVENT_HAND,
+    EVENT_HANDLE,
+    HEADLESS_CHROMIUM_ARGS,
+    WebServer,
+)
 
 TOKEN = "bench-token"
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--ignore-certificate-errors",
-]
 # Moves both emulated controllers on a small circle every animation frame.
 _MOTION_JS = """
 (() => {
@@ -123,7 +118,7 @@ def run_browser(st: ServerThread, duration_s: float, mode: str) -> dict[str, Any
     chromium = shutil.which("chromium")
     assert chromium is not None
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=chromium, args=CHROMIUM_ARGS)
+        browser = p.chromium.launch(executable_path=chromium, args=list(HEADLESS_CHROMIUM_ARGS))
         page = browser.new_page()
         page.goto(f"https://127.0.0.1:{st.server.port}/?emulate=1&token={TOKEN}")
         page.wait_for_selector("body[data-ready='true'][data-role='controller']", timeout=30000)

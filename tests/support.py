@@ -6,9 +6,11 @@ but fails it when ``MIRRORLIMB_REQUIRE_ALL=1`` (set by .ci/run): in CI nothing m
 
 from __future__ import annotations
 
+import errno
 import os
 import shutil
-from typing import Any
+from pathlib import Path
+from typing import IO, Any
 
 import pytest
 
@@ -43,3 +45,29 @@ def loopback_overrides(record_dir: str | os.PathLike[str], **extra: Any) -> dict
         "record.dir": str(record_dir),
         **extra,
     }
+
+
+class FakeFullDisk:
+    """A real file whose write raises ENOSPC once ``capacity`` bytes are written.
+
+    A fake: no small filesystem can be mounted here, and the recorder's reaction only depends
+    on the OSError from ``write``.
+    """
+
+    def __init__(self, path: Path, capacity: int) -> None:
+        self._f: IO[bytes] = open(path, "xb")  # noqa: SIM115 - closed in close()
+        self.capacity = capacity
+
+    def write(self, data: bytes) -> int:
+        if self._f.tell() + len(data) > self.capacity:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return self._f.write(data)
+
+    def flush(self) -> None:
+        self._f.flush()
+
+    def tell(self) -> int:
+        return self._f.tell()
+
+    def close(self) -> None:
+        self._f.close()

@@ -23,23 +23,12 @@ import pytest
 from mirrorlimb.config import ServerConfig
 from mirrorlimb.transport import tls
 from mirrorlimb.transport.streams import InputHub
-from mirrorlimb.transport.web import CLIENT_DIR, WebServer
+from mirrorlimb.transport.web import CLIENT_DIR, HEADLESS_CHROMIUM_ARGS, WebServer
 from support import require, require_executable
 
 pytestmark = pytest.mark.browser
 
 TOKEN = "browser-test-token"
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--ignore-certificate-errors",
-]
 
 
 def wait_until(cond: Callable[[], Any], timeout_s: float = 15.0) -> Any:
@@ -102,7 +91,9 @@ def page(server: ServerThread) -> Iterator[Any]:
 
     errors: list[str] = []
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=shutil.which(chromium), args=CHROMIUM_ARGS)
+        browser = p.chromium.launch(
+            executable_path=shutil.which(chromium), args=list(HEADLESS_CHROMIUM_ARGS)
+        )
         pg = browser.new_page()
         pg.on("pageerror", lambda e: errors.append(str(e)))
         pg.goto(f"https://127.0.0.1:{server.server.port}/?emulate=1&token={TOKEN}")

@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import asyncio
-import errno
 import io
 import json
 import os
@@ -14,7 +13,7 @@ import sys
 import time
 from collections import defaultdict
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import jsonschema
 import numpy as np
@@ -25,7 +24,7 @@ from mirrorlimb.daemon import Daemon
 from mirrorlimb.record import EpisodeReader, Recorder, read_episode
 from mirrorlimb.replay import read_metadata, replay
 from mirrorlimb.robots import Robot
-from support import loopback_overrides
+from support import FakeFullDisk, loopback_overrides
 
 DATA = Path(__file__).parent / "data"
 TOKEN = "episode-test-token-0123"
@@ -202,34 +201,6 @@ def test_checked_in_episode_replays_exactly() -> None:
     assert "check passed" in out.stderr
 
 
-class _FailingFile(io.RawIOBase):
-    """A file that fills up: writes fail with ENOSPC after ``limit`` bytes (a fake disk)."""
-
-    def __init__(self, path: Path, limit: int) -> None:
-        self._f: IO[bytes] = open(path, "xb")  # noqa: SIM115 - closed in close()
-        self._left = limit
-
-    def writable(self) -> bool:
-        return True
-
-    def write(self, b: Any) -> int:
-        data = bytes(b)
-        if len(data) > self._left:
-            raise OSError(errno.ENOSPC, "No space left on device")
-        self._left -= len(data)
-        return self._f.write(data)
-
-    def flush(self) -> None:
-        self._f.flush()
-
-    def tell(self) -> int:
-        return self._f.tell()
-
-    def close(self) -> None:
-        self._f.close()
-        super().close()
-
-
 async def test_failing_disk_stops_recording_and_teleop_goes_on(g1: Robot, tmp_path: Path) -> None:
     d = Daemon(_cfg(tmp_path), robot=g1, out=io.StringIO())
     rec = Recorder(
@@ -237,7 +208,7 @@ async def test_failing_disk_stops_recording_and_teleop_goes_on(g1: Robot, tmp_pa
         robot=g1.name,
         config_text="",
         version="test",
-        opener=lambda p: _FailingFile(p, 200_000),  # type: ignore[arg-type,return-value]
+        opener=lambda p: FakeFullDisk(p, 200_000),  # type: ignore[arg-type,return-value]
     )
     d.recorder = rec
     d.hub.raw_sink = rec.raw_sink

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import errno
 import json
 import logging
 import math
@@ -30,6 +29,7 @@ from mirrorlimb.errors import RecordingError
 from mirrorlimb.ik import ArmSolution, IkResult
 from mirrorlimb.record import Recorder, image_bytes, read_episode, summarize
 from mirrorlimb.schema import Button, Hand, HandFrame, Handle, HandleFrame, Pose
+from support import FakeFullDisk
 
 SRC = Path(__file__).resolve().parents[1] / "src"
 CONFIG_TEXT = 'robot = "g1_dex"\n[record]\nqueue_size = 4096\n'
@@ -395,32 +395,6 @@ def test_unwritable_directory_reports_a_clear_error_and_producer_keeps_going(
     assert rec.stats()["dropped_failed"] == {"/metrics": 10, "/input/raw": 10}
     assert len([r for r in caplog.records if r.levelno == logging.ERROR]) == 1
     rec.close()
-
-
-class FakeFullDisk:
-    """A real file whose write raises ENOSPC once ``capacity`` bytes are written.
-
-    A fake: no small filesystem can be mounted here, and the recorder's reaction only depends
-    on the OSError from ``write``.
-    """
-
-    def __init__(self, path: Path, capacity: int) -> None:
-        self._f: IO[bytes] = open(path, "xb")  # noqa: SIM115
-        self.capacity = capacity
-
-    def write(self, data: bytes) -> int:
-        if self._f.tell() + len(data) > self.capacity:
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-        return self._f.write(data)
-
-    def flush(self) -> None:
-        self._f.flush()
-
-    def tell(self) -> int:
-        return self._f.tell()
-
-    def close(self) -> None:
-        self._f.close()
 
 
 def test_disk_full_mid_episode_stops_recording_keeps_good_chunks(

@@ -30,6 +30,16 @@ def panda() -> tuple[Robot, mujoco.MjModel]:
     return r, r.build_mjmodel()
 
 
+@pytest.fixture(params=["g1_dex", "panda"])
+def robot_and_model(
+    request: pytest.FixtureRequest,
+    g1: tuple[Robot, mujoco.MjModel],
+    panda: tuple[Robot, mujoco.MjModel],
+) -> tuple[Robot, mujoco.MjModel]:
+    """Each shipped robot with its compiled model (built once per module)."""
+    return g1 if request.param == "g1_dex" else panda
+
+
 @pytest.fixture
 def sim(g1: tuple[Robot, mujoco.MjModel]) -> Iterator[Sim]:
     s = Sim(*g1)
@@ -44,11 +54,8 @@ def _step_targets(r: Robot, size: float) -> np.ndarray:
     return r.q_home_rad + np.where(up, 1.0, -1.0) * size * span
 
 
-@pytest.mark.parametrize("name", ["g1_dex", "panda"])
-def test_every_joint_tracks_a_step(
-    g1: tuple[Robot, mujoco.MjModel], panda: tuple[Robot, mujoco.MjModel], name: str
-) -> None:
-    r, m = g1 if name == "g1_dex" else panda
+def test_every_joint_tracks_a_step(robot_and_model: tuple[Robot, mujoco.MjModel]) -> None:
+    r, m = robot_and_model
     s = Sim(r, m)
     target = _step_targets(r, 0.15)
     s.set_command(target)
@@ -143,11 +150,8 @@ def test_objects_never_sleep_without_the_option() -> None:
     s.close()
 
 
-@pytest.mark.parametrize("name", ["g1_dex", "panda"])
-def test_ee_pose_matches_pinocchio(
-    g1: tuple[Robot, mujoco.MjModel], panda: tuple[Robot, mujoco.MjModel], name: str
-) -> None:
-    r, m = g1 if name == "g1_dex" else panda
+def test_ee_pose_matches_pinocchio(robot_and_model: tuple[Robot, mujoco.MjModel]) -> None:
+    r, m = robot_and_model
     s = Sim(r, m)
     pd = r.pin_model.createData()
     pin.framesForwardKinematics(r.pin_model, pd, s.q_rad())

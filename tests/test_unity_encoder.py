@@ -28,19 +28,26 @@ NAMES = ("mirrorlimb_v1_right", "mirrorlimb_v1_left_partial", "legacy_left")
 pytestmark = pytest.mark.mono
 
 
-@pytest.fixture(scope="module")
-def driver(tmp_path_factory: pytest.TempPathFactory) -> tuple[str, Path]:
+def _compile(
+    tmp_path_factory: pytest.TempPathFactory, name: str, *sources: Path
+) -> tuple[str, Path]:
+    """mcs-compile ``sources`` into ``name``.exe (warnings are errors); (mono, the exe)."""
     mcs = require_executable("mcs")
     mono = require_executable("mono")
-    out = tmp_path_factory.mktemp("csharp") / "EncoderGoldenDriver.exe"
+    out = tmp_path_factory.mktemp(name) / f"{name}.exe"
     res = subprocess.run(
-        [mcs, "-warnaserror+", f"-out:{out}", str(ENCODER), str(DRIVER)],
+        [mcs, "-warnaserror+", f"-out:{out}", *map(str, sources)],
         capture_output=True,
         text=True,
         timeout=120,
     )
     assert res.returncode == 0, res.stdout + res.stderr
     return mono, out
+
+
+@pytest.fixture(scope="module")
+def driver(tmp_path_factory: pytest.TempPathFactory) -> tuple[str, Path]:
+    return _compile(tmp_path_factory, "EncoderGoldenDriver", ENCODER, DRIVER)
 
 
 def run_driver(driver: tuple[str, Path], inputs: Path, output: Path) -> bytes:
@@ -74,25 +81,7 @@ def test_csharp_packet_decodes_in_python(driver: tuple[str, Path], tmp_path: Pat
 @pytest.fixture(scope="module")
 def sender_loop(tmp_path_factory: pytest.TempPathFactory) -> tuple[str, Path]:
     """The MonoBehaviour compiled against API stubs, with a driver that fakes the subsystem."""
-    mcs = require_executable("mcs")
-    mono = require_executable("mono")
-    out = tmp_path_factory.mktemp("csharp_sender") / "SenderLoopDriver.exe"
-    res = subprocess.run(
-        [
-            mcs,
-            "-warnaserror+",
-            f"-out:{out}",
-            str(ENCODER),
-            str(SENDER),
-            str(STUBS),
-            str(LOOP_DRIVER),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert res.returncode == 0, res.stdout + res.stderr
-    return mono, out
+    return _compile(tmp_path_factory, "SenderLoopDriver", ENCODER, SENDER, STUBS, LOOP_DRIVER)
 
 
 async def test_unity_sender_streams_both_hands_in_openxr_order(

@@ -224,14 +224,11 @@ class CameraRig:
         self._stop = True
         with contextlib.suppress(RuntimeError):  # already released: the thread is awake
             self._go.release()
-        t = self._thread
-        if t is not None and t.is_alive() and t is not threading.current_thread():
-            t.join(timeout_s)
+        priority.join(self._thread, timeout_s)
 
     @property
     def running(self) -> bool:
-        t = self._thread
-        return t is not None and t.is_alive()
+        return priority.alive(self._thread)
 
     @property
     def busy(self) -> bool:

@@ -120,14 +120,11 @@ class ControlLoop:
     def stop(self, timeout_s: float = 5.0) -> None:
         """Stop after the current tick (idempotent)."""
         self._stop.set()
-        t = self._thread
-        if t is not None and t.is_alive() and t is not threading.current_thread():
-            t.join(timeout_s)
+        priority.join(self._thread, timeout_s)
 
     @property
     def running(self) -> bool:
-        t = self._thread
-        return t is not None and t.is_alive()
+        return priority.alive(self._thread)
 
     def _run(self) -> None:
         # FIFO only with a CPU of its own or another CPU left for the rest of the daemon

@@ -8,6 +8,9 @@ real-time FIFO priority, as robot control loops usually do; otherwise it tries a
 value, and otherwise keeps what it has. Background threads (recorder, cameras) lower their own
 nice value, which needs no privilege.
 
+Also the two thread lifecycle helpers the daemon's thread owners share (:func:`alive`,
+:func:`join`).
+
 Linux applies both per thread (``sched_setscheduler(0, ...)`` and ``setpriority`` on the
 thread id); elsewhere every call here is a no-op that says so.
 """
@@ -207,3 +210,16 @@ class TickPacer:
             self._idle.wait((deadline - now) / 1e9)  # until it ends
         if waited:
             self.waits += 1
+
+
+def alive(thread: threading.Thread | None) -> bool:
+    """Whether ``thread`` exists and runs."""
+    return thread is not None and thread.is_alive()
+
+
+def join(thread: threading.Thread | None, timeout_s: float) -> None:
+    """Wait up to ``timeout_s`` for ``thread`` to end; a no-op for none, a finished thread,
+    or the calling thread itself (a stop requested from inside it)."""
+    if alive(thread) and thread is not threading.current_thread():
+        assert thread is not None
+        thread.join(timeout_s)

@@ -25,7 +25,6 @@ import shutil
 import socket
 import ssl
 import subprocess
-import tempfile
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,6 +36,7 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from mirrorlimb.errors import ConfigError
+from mirrorlimb.transport.streams import write_bytes_atomic
 
 #: Environment variable that overrides the data directory (tests, portable installs).
 DATA_DIR_ENV = "MIRRORLIMB_DATA_DIR"
@@ -176,20 +176,6 @@ def _general_name(host: str) -> x509.GeneralName:
         return x509.DNSName(host)
 
 
-def _write_private(path: Path, data: bytes, mode: int) -> None:
-    """Write ``data`` to ``path`` atomically, the file created with ``mode`` (never wider)."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        os.fchmod(fd, mode)
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-
-
 def generate_certificate(
     cert_path: Path, key_path: Path, hosts: Iterable[str], now: dt.datetime | None = None
 ) -> CertInfo:
@@ -226,8 +212,8 @@ def generate_certificate(
         serialization.PrivateFormat.PKCS8,
         serialization.NoEncryption(),
     )
-    _write_private(key_path, key_pem, 0o600)
-    _write_private(cert_path, cert.public_bytes(serialization.Encoding.PEM), 0o644)
+    write_bytes_atomic(key_path, key_pem, 0o600)
+    write_bytes_atomic(cert_path, cert.public_bytes(serialization.Encoding.PEM), 0o644)
     return load_certificate(cert_path, key_path)
 
 

@@ -69,6 +69,19 @@ log = logging.getLogger(__name__)
 
 #: Where the page lives in a source checkout (``webxr_client/`` beside ``src/``).
 CLIENT_DIR = Path(__file__).resolve().parents[3] / "webxr_client"
+#: Flags to run the page in headless Chromium with the iwer headset emulation (``?emulate=1``):
+#: what the browser tests and benchmarks/web_latency.py launch.
+HEADLESS_CHROMIUM_ARGS: tuple[str, ...] = (
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--ignore-certificate-errors",
+)
 #: URL prefix -> directory inside ``node_modules`` (only built browser bundles are exposed).
 VENDOR_DIRS: dict[str, str] = {
     "socket.io-client": "socket.io-client/dist",
