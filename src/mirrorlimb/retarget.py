@@ -33,8 +33,8 @@ from typing import NamedTuple
 
 import numpy as np
 import pinocchio as pin
-import scipy.linalg.lapack  # type: ignore[import-untyped]
 
+from mirrorlimb import retarget_kernel as kernel
 from mirrorlimb.config import RetargetConfig
 from mirrorlimb.errors import RobotError
 from mirrorlimb.robot_spec import HandSpec
@@ -42,9 +42,7 @@ from mirrorlimb.rotations import F64, matrix_from_xyzw, xyzw_from_matrix
 
 log = logging.getLogger(__name__)
 
-_dposv = scipy.linalg.lapack.dposv  # 7x7 SPD solve without numpy.linalg's per-call overhead
-_dpotrs = scipy.linalg.lapack.dpotrs  # another right-hand side with dposv's Cholesky factor
-_clip = np.clip
+_kernel_solve = kernel.solve
 _update_frame = pin.updateFramePlacement
 _frame_jacobian = pin.getFrameJacobian
 _LWA = pin.LOCAL_WORLD_ALIGNED
@@ -70,15 +68,10 @@ _HUMAN_CHAINS = (THUMB_CHAIN, INDEX_CHAIN, MIDDLE_CHAIN)
 # for the scale until an operator is calibrated.
 NOMINAL_HUMAN_PATH_M = (0.130, 0.180, 0.190)
 
-_MAX_STEP_RAD = 0.5  # trust region: no joint moves more than this in one iteration
-_LAMBDA_MIN = 1e-12
 # Frames without restarts after a round of seeds gained nothing; doubles per fruitless round.
 _RESTART_PAUSE = 8
 _RESTART_PAUSE_MAX = 512
 _EXTRAPOLATE_MAX_RAD = 0.3  # larger frame-to-frame changes are not extrapolated
-_COST_REL_TOL = 1e-4  # relative cost decrease below which the optimiser stops
-_COST_DONE = 0.5 * 5e-5**2  # cost of a 50 um tip error: nothing left to gain
-_LAMBDA_MAX = 1e3
 _SCALE_MIN = 0.2
 _SCALE_MAX = 5.0
 
@@ -288,44 +281,12 @@ class DexRetargeter:
         self._q_delta = self._q.copy()
         self._have_prev = False
         self._targets = np.zeros((3, 3))  # model frame
-        self._err3 = [np.zeros((3, 3)), np.zeros((3, 3))]
-        self._err = [e.reshape(9) for e in self._err3]  # views
-        self._tips = [np.zeros((3, 3)), np.zeros((3, 3))]  # model frame
-        self._kin_q: list[list[float]] = [[], []]  # where each slot's kinematics were taken
-        # Per slot: the tip Jacobians (18, n), rows 0-8 linear (d tips / dq: thumb, index,
-        # middle) and rows 9-17 angular (the joint axes in the model frame), as views.
-        self._jc = [np.zeros((18, n)), np.zeros((18, n))]
-        self._jt = [jc[:9] for jc in self._jc]
-        self._ja = [jc[9:] for jc in self._jc]
-        self._jt_rows = [[jt[3 * k : 3 * k + 3] for k in range(3)] for jt in self._jt]
-        self._ja_rows = [[ja[3 * k : 3 * k + 3] for k in range(3)] for ja in self._ja]
-        # Newton's Hessian is the upper triangle (mirrored) of jc' [W; K] jt, where K is the
-        # block diagonal of [r_k]x' (r = W e + b, k = thumb, index, middle): the second
-        # derivative of a tip, d2 p / dq_i dq_j = a_i x J_j for joint i upstream of j, weighted
-        # by r. In a Pinocchio model a parent's velocity index is below its children's, so
-        # "upstream" is i <= j. K (81,) = r (9,) . _skew_basis (9, 81).
-        self._WK = np.zeros((18, 9))
-        self._K_flat = self._WK[9:].reshape(81)  # view
-        basis = np.zeros((9, 9, 9))
-        for k in range(3):
-            o = 3 * k
-            for row, col, comp, sign in (
-                (0, 1, 2, 1.0),
-                (0, 2, 1, -1.0),
-                (1, 0, 2, -1.0),
-                (1, 2, 0, 1.0),
-                (2, 0, 1, 1.0),
-                (2, 1, 0, -1.0),
-            ):
-                basis[o + comp, o + row, o + col] = sign
-        self._skew_basis = basis.reshape(9, 81)
-        self._upper = np.triu(np.ones((n, n), dtype=bool))
-        self._eye = np.eye(n)
-        self._s = np.zeros(n)
-        self._we = [np.zeros(9), np.zeros(9)]
-        self._tips_h = np.zeros((3, 3))
-        self._lo_list: list[float] = self._lo_m.tolist()
-        self._hi_list: list[float] = self._hi_m.tolist()
+        self._err_out = np.zeros(9)  # the solution's tips - targets (thumb, index, middle)
+        self._tips_h = np.zeros((3, 3))  # human tips - wrist, robot frame
+        self._chain, self._topo, self._tip_table = kernel.chain_from_model(self._m, self._tip_fids)
+        self._max_iterations = int(cfg.max_iterations)
+        self._damping = float(cfg.damping)
+        self._step_tol = float(cfg.step_tol_rad)
         # Cost weights: tips (identity), thumb-index and thumb-middle vectors, pinch prior.
         E = [np.zeros((3, 9)) for _ in FINGERS]
         for k in range(3):
@@ -333,8 +294,7 @@ class DexRetargeter:
         d01, d02 = E[0] - E[1], E[0] - E[2]
         self._W_base: F64 = np.eye(9) + cfg.pair_weight * (d01.T @ d01 + d02.T @ d02)
         self._W_pinch: F64 = d01.T @ d01
-        self._W = self._WK[:9]  # view: the weights of the Hessian product
-        np.copyto(self._W, self._W_base)
+        self._W = self._W_base.copy()
         self._init_cost_floor()
         self._b = np.zeros(9)
         self._c0 = 0.0
@@ -343,6 +303,12 @@ class DexRetargeter:
         self.held_count = 0
         """Steps whose input was not finite or degenerate (the last output was held)."""
         self._closure_q = self.open_q_rad.copy()
+        # Compile (or load) the kernel for exactly these argument types now, not in a tick.
+        q0 = self._q.copy()
+        self._targets[:] = self._tip_table[:, 1:]
+        self._solve()
+        self._q[:] = q0
+        self._err_out[:] = 0.0
 
     # --- setup helpers -------------------------------------------------------------------
 
@@ -541,7 +507,7 @@ class DexRetargeter:
             if max(delta.max(), -delta.min()) < _EXTRAPOLATE_MAX_RAD:
                 q += delta
         self._set_weights(beta)
-        cost, slot, iters = self._solve()
+        cost, iters = self._solve()
         np.copyto(self._q_prev, self._q_start)
         self._have_prev = not warm
 
@@ -551,7 +517,7 @@ class DexRetargeter:
         # pause, for twice as long after each such round, and then need an error 1.5 times
         # the one that round ended with.
         # The pinch prior moves tips off their targets on purpose: no restarts while it acts.
-        err = self._frame_err(slot)
+        err = self._frame_err()
         if cfg.restart_tol_m <= 0.0 or err <= cfg.restart_tol_m:
             self._restart_pause = _RESTART_PAUSE
             self._restart_floor_m = 0.0
@@ -561,18 +527,19 @@ class DexRetargeter:
             self._restart_wait -= 1
         else:
             best_q = self._q.copy()
+            best_err = self._err_out.copy()
             self._q[:] = self._seeds[self._seed_next]
             self._seed_next = max(1, (self._seed_next + 1) % len(self._seeds))
-            cost2, slot2, iters2 = self._solve()
+            cost2, iters2 = self._solve()
             iters += iters2
             self.restart_count += 1
             if cost2 < 0.5 * cost:
-                slot = slot2
                 self._have_prev = False  # the restart's jump is no motion to continue
-                err = self._frame_err(slot)
+                err = self._frame_err()
                 self._restart_failures = 0
             else:
                 self._q[:] = best_q
+                self._err_out[:] = best_err
                 self._restart_failures += 1
                 if (
                     self._restart_failures >= len(self._seeds) - 1
@@ -611,9 +578,9 @@ class DexRetargeter:
         v = np.array(ell)
         return 0.5 * float(v.dot(self._floor_G.dot(v)))
 
-    def _frame_err(self, slot: int) -> float:
-        """Largest tip error (m) of the state in ``slot``."""
-        x0, y0, z0, x1, y1, z1, x2, y2, z2 = self._err[slot].tolist()
+    def _frame_err(self) -> float:
+        """Largest tip error (m) of the last solution."""
+        x0, y0, z0, x1, y1, z1, x2, y2, z2 = self._err_out.tolist()
         return math.sqrt(
             max(
                 x0 * x0 + y0 * y0 + z0 * z0,
@@ -622,109 +589,29 @@ class DexRetargeter:
             )
         )
 
-    def _solve(self) -> tuple[float, int, int]:
-        """Projected Levenberg-Marquardt from ``self._q``; returns (cost, slot, iterations).
+    def _solve(self) -> tuple[float, int]:
+        """Projected Levenberg-Marquardt from ``self._q`` (compiled: :mod:`retarget_kernel`).
 
-        Newton's Hessian (Gauss-Newton plus the tips' second derivatives weighted by the
-        residual: out-of-reach targets leave a residual of centimetres, where Gauss-Newton
-        alone overshoots). Leaves the solution in ``self._q`` and its tip errors in
-        ``self._err[slot]``.
+        Returns (cost, iterations); leaves the solution in ``self._q`` and its tip errors in
+        ``self._err_out``.
         """
-        cfg = self.cfg
-        q, q_try = self._q, self._q_try
-        lo, hi = self._lo_m, self._hi_m
-        np.minimum(np.maximum(q, lo, out=q), hi, out=q)
-        lo_l, hi_l = self._lo_list, self._hi_list
-        n = self._perm.size
-        eye = self._eye
-        s = self._s
-        ql: list[float] = q.tolist()
-        if ql == self._kin_q[1]:  # kinematics already known (warm start = the last result)
-            cur, alt = 1, 0
-            cost = self._residual(cur)
-        elif ql == self._kin_q[0]:
-            cur, alt = 0, 1
-            cost = self._residual(cur)
-        else:
-            cur, alt = 0, 1
-            cost = self._evaluate(q, cur)
-        lam = cfg.damping
-        iters = 0
-        linearized = False
-        H = g = eye
-        for _ in range(cfg.max_iterations):
-            if cost < _COST_DONE:
-                break
-            if not linearized:  # a new point: its gradient and Hessian (kept on a rejection)
-                Jt = self._jt[cur]
-                r = self._we[cur]
-                g = Jt.T.dot(r)
-                np.dot(r, self._skew_basis, out=self._K_flat)
-                M = self._jc[cur].T.dot(self._WK.dot(Jt))
-                H = np.where(self._upper, M, M.T)
-                # Joints pinned at a bound by the descent direction are taken out of the step.
-                ql, gl = q.tolist(), g.tolist()
-                pinned = [
-                    i
-                    for i in range(n)
-                    if (ql[i] <= lo_l[i] and gl[i] > 0.0) or (ql[i] >= hi_l[i] and gl[i] < 0.0)
-                ]
-                for i in pinned:  # few: basic indexing beats fancy indexing here
-                    H[i, :] = 0.0
-                    H[:, i] = 0.0
-                    H[i, i] = 1.0
-                    g[i] = 0.0
-                linearized = True
-            # Far from the optimum the Hessian may be indefinite: damping until it is not.
-            chol, dq, info = _dposv(H + lam * eye, g)
-            if info != 0:
-                lam *= 10.0
-                if lam > _LAMBDA_MAX:
-                    break
-                continue
-            big = max(map(abs, dq.tolist()))
-            if big > _MAX_STEP_RAD:
-                dq *= _MAX_STEP_RAD / big
-            np.subtract(q, dq, out=q_try)
-            np.minimum(np.maximum(q_try, lo, out=q_try), hi, out=q_try)
-            np.subtract(q, q_try, out=s)  # the step taken, q - q_try
-            if max(map(abs, s.tolist())) < cfg.step_tol_rad:
-                break
-            iters += 1
-            cost_try = self._evaluate(q_try, alt)
-            if cost_try <= cost:
-                # Converged when the model is accurate on this step (actual and predicted
-                # decrease within 10 %) and its next step, from the model's gradient at q_try
-                # (g - H s, less components that push a joint at a bound further out), moves
-                # no joint by step_tol_rad: the check the next iteration would make, one
-                # evaluation early.
-                Hs = H.dot(s)
-                predicted = float(g.dot(s)) - 0.5 * float(s.dot(Hs))
-                actual = cost - cost_try
-                done = False
-                if abs(actual - predicted) <= 0.1 * actual:
-                    g1 = np.subtract(g, Hs, out=Hs)
-                    g1l, qt = g1.tolist(), q_try.tolist()
-                    for i in range(n):
-                        gi = g1l[i]
-                        if (qt[i] <= lo_l[i] and gi > 0.0) or (qt[i] >= hi_l[i] and gi < 0.0):
-                            g1[i] = 0.0
-                    s_next, _ = _dpotrs(chol, g1)
-                    done = 0.5 * float(g1.dot(s_next)) <= _COST_REL_TOL * cost_try
-                q, q_try = q_try, q
-                cur, alt = alt, cur
-                stalled = cost - cost_try <= _COST_REL_TOL * cost
-                cost = cost_try
-                lam = max(lam / 3.0, _LAMBDA_MIN)
-                linearized = False
-                if stalled or done:
-                    break
-            else:
-                lam *= 10.0
-                if lam > _LAMBDA_MAX:
-                    break
-        self._q, self._q_try = q, q_try
-        return cost, cur, iters
+        cost, iters = _kernel_solve(
+            self._q,
+            self._lo_m,
+            self._hi_m,
+            self._targets,
+            self._W,
+            self._b,
+            self._c0,
+            self._chain,
+            self._topo,
+            self._tip_table,
+            self._max_iterations,
+            self._damping,
+            self._step_tol,
+            self._err_out,
+        )
+        return float(cost), int(iters)
 
     def _hold(self) -> RetargetResult:
         self.held_count += 1
@@ -743,42 +630,6 @@ class DexRetargeter:
         self._b[0:3] = wp2 * d01
         self._b[3:6] = -wp2 * d01
         self._c0 = 0.5 * wp2 * float(d01 @ d01)
-
-    def _evaluate(self, q: F64, slot: int) -> float:
-        """Tips, their Jacobians and the cost terms at ``q`` into ``slot``; returns the cost.
-
-        Writes ``_tips[slot]`` (3, 3) (model frame, thumb, index, middle), ``_jc[slot]``
-        (18, n) = d tips / dq and the joint axes, and what :meth:`_residual` writes. The
-        kinematics depend on ``q`` only: they are kept with ``q`` for the next step, which
-        usually starts where this one ended (the previous result as warm start).
-        """
-        m, d = self._m, self._d
-        f0, f1, f2 = self._tip_fids
-        pin.computeJointJacobians(m, d, q)
-        tips = self._tips[slot]
-        # unrolled, and the six row blocks in one copy: half the cost of a loop of slices
-        tips[0] = _update_frame(m, d, f0).translation
-        tips[1] = _update_frame(m, d, f1).translation
-        tips[2] = _update_frame(m, d, f2).translation
-        J0 = _frame_jacobian(m, d, f0, _LWA)
-        J1 = _frame_jacobian(m, d, f1, _LWA)
-        J2 = _frame_jacobian(m, d, f2, _LWA)
-        np.concatenate((J0[:3], J1[:3], J2[:3], J0[3:], J1[3:], J2[3:]), out=self._jc[slot])
-        self._kin_q[slot] = q.tolist()
-        return self._residual(slot)
-
-    def _residual(self, slot: int) -> float:
-        """From the kinematics in ``slot``: ``_err[slot]`` (9,) = tips - targets and
-        ``_we[slot]`` = W e + b (the cost gradient factor); returns the cost."""
-        e = self._err[slot]
-        np.subtract(self._tips[slot], self._targets, out=self._err3[slot])
-        We = self._we[slot]
-        np.matmul(self._W, e, out=We)
-        if self._beta == 0.0:  # b = 0, c0 = 0
-            return 0.5 * float(e @ We)
-        cost = 0.5 * float(e @ We) + float(self._b @ e) + self._c0
-        We += self._b
-        return cost
 
 
 class GripperMapper:

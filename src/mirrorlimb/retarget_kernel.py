@@ -1,0 +1,428 @@
+"""Compiled inner loop of :class:`~mirrorlimb.retarget.DexRetargeter`.
+
+A hand's fingers are a few short chains of 1-DoF joints, and the optimiser needs the three
+fingertip positions and their Jacobians a few times per frame. Pinocchio computes those in
+microseconds, but each call, and each numpy operation of the Levenberg-Marquardt step around it,
+costs about as much again in Python: per hand and frame the loop was ~90 % interpreter glue.
+Here the kinematics and the whole projected LM solve are one function compiled by numba.
+
+The chain is read out of the Pinocchio hand model (:func:`chain_from_model`): each joint's
+parent, placement, axis and kind (revolute or prismatic). The kinematics follow Pinocchio's
+conventions exactly (``oMi[j] = oMi[parent] * jointPlacement[j] * M_joint(q)``; Jacobians
+``LOCAL_WORLD_ALIGNED`` at the tip frame), and the tests check them against Pinocchio itself.
+
+Compiled on first use (~4 s) and cached on disk (numba's cache: next to this file, else in the
+user's cache directory; ~0.3 s to load). ``DexRetargeter`` makes its first call when it is
+built, with the very argument types of the control loop, so no tick ever waits for the compiler.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+
+from mirrorlimb.errors import RobotError
+from mirrorlimb.rotations import F64
+
+log = logging.getLogger(__name__)
+
+try:
+    import numba
+except ImportError as exc:  # pragma: no cover - a declared dependency
+    raise ImportError("mirrorlimb needs numba (pip install numba)") from exc
+
+MAX_STEP_RAD = 0.5  # trust region: no joint moves more than this in one iteration
+LAMBDA_MIN = 1e-12
+LAMBDA_MAX = 1e3
+COST_REL_TOL = 1e-4  # relative cost decrease below which the optimiser stops
+COST_DONE = 0.5 * 5e-5**2  # cost of a 50 um tip error: nothing left to gain
+
+REVOLUTE = 0
+PRISMATIC = 1
+
+# Columns of the float chain table: placement rotation (row-major), translation, axis, kind.
+_ROT, _POS, _AXIS, _KIND = slice(0, 9), slice(9, 12), slice(12, 15), 15
+CHAIN_COLS = 16
+
+_AXES = {"X": (1.0, 0.0, 0.0), "Y": (0.0, 1.0, 0.0), "Z": (0.0, 0.0, 1.0)}
+
+
+def chain_from_model(
+    model: pin.Model, tip_frame_ids: tuple[int, ...]
+) -> tuple[F64, np.ndarray[Any, np.dtype[np.int64]], F64]:
+    """The kernel's description of ``model``'s joints and the tips in ``tip_frame_ids``.
+
+    Returns ``chain`` (nj, 16) floats (placement rotation row-major, translation, joint axis,
+    kind), ``topo`` (nj, 2) ints (parent kernel index or -1 for the model's root, index in
+    q), and ``tips`` (k, 4) floats (kernel index of the tip's joint, tip offset in that joint's
+    frame). Kernel joint ``i`` is Pinocchio joint ``i + 1``. Raises ``RobotError`` for a joint
+    the kernel does not know (only 1-DoF revolute and prismatic joints), or a tip frame that is
+    not on a joint, or has a rotation-only offset that the kernel would drop (it never does:
+    only the tip's position is used).
+    """
+    nj = model.njoints - 1
+    chain = np.zeros((nj, CHAIN_COLS))
+    topo = np.zeros((nj, 2), dtype=np.int64)
+    for j in range(1, model.njoints):
+        jm = model.joints[j]
+        name = jm.shortname()
+        if name in ("JointModelRX", "JointModelRY", "JointModelRZ"):
+            kind, axis = REVOLUTE, _AXES[name[-1]]
+        elif name in ("JointModelPX", "JointModelPY", "JointModelPZ"):
+            kind, axis = PRISMATIC, _AXES[name[-1]]
+        elif name == "JointModelRevoluteUnaligned":
+            kind, axis = REVOLUTE, tuple(np.asarray(jm.extract().axis, dtype=float))
+        elif name == "JointModelPrismaticUnaligned":
+            kind, axis = PRISMATIC, tuple(np.asarray(jm.extract().axis, dtype=float))
+        else:
+            raise RobotError(
+                f"joint {model.names[j]!r} is a {name}; hand retargeting supports 1-DoF revolute"
+                " and prismatic joints"
+            )
+        a = np.asarray(axis, dtype=float)
+        a = a / np.linalg.norm(a)
+        M = model.jointPlacements[j]
+        chain[j - 1, _ROT] = np.asarray(M.rotation).reshape(9)
+        chain[j - 1, _POS] = np.asarray(M.translation)
+        chain[j - 1, _AXIS] = a
+        chain[j - 1, _KIND] = kind
+        topo[j - 1, 0] = int(model.parents[j]) - 1
+        topo[j - 1, 1] = int(model.idx_qs[j])
+    tips = np.zeros((len(tip_frame_ids), 4))
+    for k, fid in enumerate(tip_frame_ids):
+        frame = model.frames[fid]
+        if int(frame.parentJoint) == 0:
+            raise RobotError(f"tip frame {frame.name!r} is not moved by any joint")
+        tips[k, 0] = int(frame.parentJoint) - 1
+        tips[k, 1:] = np.asarray(frame.placement.translation)
+    return chain, topo, tips
+
+
+def _jit(fn: Any) -> Any:
+    try:
+        return numba.njit(cache=True, nogil=False)(fn)
+    except RuntimeError as exc:  # no writable cache location: compile per process
+        log.info("numba cache unavailable (%s); compiling per process", exc)
+        return numba.njit(cache=False, nogil=False)(fn)
+
+
+@_jit
+def _kinematics(q, chain, topo, tips, tip_pos, jac, rot, pos):  # type: ignore[no-untyped-def]
+    """Tip positions (k, 3) and Jacobians (k*6, n) at ``q`` into ``tip_pos`` and ``jac``.
+
+    ``jac`` rows 0 .. 3k-1 are the tips' linear Jacobians (tip by tip), rows 3k .. 6k-1 their
+    angular ones (the world axes of the tip's revolute joints). ``rot`` (nj, 3, 3) and
+    ``pos`` (nj, 3) are scratch: each joint's world pose.
+    """
+    nj = chain.shape[0]
+    for j in range(nj):
+        # local placement, then the joint's own motion
+        c = chain[j]
+        parent = topo[j, 0]
+        qj = q[topo[j, 1]]
+        ax, ay, az = c[12], c[13], c[14]
+        # L = placement rotation (row-major in c[0:9]); R_local = L @ exp(axis q) for revolute
+        if c[15] == 0.0:
+            s = math.sin(qj)
+            co = math.cos(qj)
+            t = 1.0 - co
+            e00 = co + ax * ax * t
+            e01 = ax * ay * t - az * s
+            e02 = ax * az * t + ay * s
+            e10 = ay * ax * t + az * s
+            e11 = co + ay * ay * t
+            e12 = ay * az * t - ax * s
+            e20 = az * ax * t - ay * s
+            e21 = az * ay * t + ax * s
+            e22 = co + az * az * t
+            l00 = c[0] * e00 + c[1] * e10 + c[2] * e20
+            l01 = c[0] * e01 + c[1] * e11 + c[2] * e21
+            l02 = c[0] * e02 + c[1] * e12 + c[2] * e22
+            l10 = c[3] * e00 + c[4] * e10 + c[5] * e20
+            l11 = c[3] * e01 + c[4] * e11 + c[5] * e21
+            l12 = c[3] * e02 + c[4] * e12 + c[5] * e22
+            l20 = c[6] * e00 + c[7] * e10 + c[8] * e20
+            l21 = c[6] * e01 + c[7] * e11 + c[8] * e21
+            l22 = c[6] * e02 + c[7] * e12 + c[8] * e22
+            tx, ty, tz = c[9], c[10], c[11]
+        else:
+            l00, l01, l02 = c[0], c[1], c[2]
+            l10, l11, l12 = c[3], c[4], c[5]
+            l20, l21, l22 = c[6], c[7], c[8]
+            # translation: placement + (placement rotation) axis q
+            tx = c[9] + (c[0] * ax + c[1] * ay + c[2] * az) * qj
+            ty = c[10] + (c[3] * ax + c[4] * ay + c[5] * az) * qj
+            tz = c[11] + (c[6] * ax + c[7] * ay + c[8] * az) * qj
+        if parent < 0:
+            rot[j, 0, 0], rot[j, 0, 1], rot[j, 0, 2] = l00, l01, l02
+            rot[j, 1, 0], rot[j, 1, 1], rot[j, 1, 2] = l10, l11, l12
+            rot[j, 2, 0], rot[j, 2, 1], rot[j, 2, 2] = l20, l21, l22
+            pos[j, 0], pos[j, 1], pos[j, 2] = tx, ty, tz
+        else:
+            P = rot[parent]
+            for r in range(3):
+                p0, p1, p2 = P[r, 0], P[r, 1], P[r, 2]
+                rot[j, r, 0] = p0 * l00 + p1 * l10 + p2 * l20
+                rot[j, r, 1] = p0 * l01 + p1 * l11 + p2 * l21
+                rot[j, r, 2] = p0 * l02 + p1 * l12 + p2 * l22
+                pos[j, r] = pos[parent, r] + p0 * tx + p1 * ty + p2 * tz
+    nt = tips.shape[0]
+    jac[:, :] = 0.0
+    for k in range(nt):
+        j = int(tips[k, 0])
+        R = rot[j]
+        ox, oy, oz = tips[k, 1], tips[k, 2], tips[k, 3]
+        px = pos[j, 0] + R[0, 0] * ox + R[0, 1] * oy + R[0, 2] * oz
+        py = pos[j, 1] + R[1, 0] * ox + R[1, 1] * oy + R[1, 2] * oz
+        pz = pos[j, 2] + R[2, 0] * ox + R[2, 1] * oy + R[2, 2] * oz
+        tip_pos[k, 0], tip_pos[k, 1], tip_pos[k, 2] = px, py, pz
+        lin = 3 * k
+        ang = 3 * nt + 3 * k
+        while j >= 0:
+            c = chain[j]
+            R = rot[j]
+            ax, ay, az = c[12], c[13], c[14]
+            # world axis = R_j axis (a rotation about the axis leaves it in place)
+            wx = R[0, 0] * ax + R[0, 1] * ay + R[0, 2] * az
+            wy = R[1, 0] * ax + R[1, 1] * ay + R[1, 2] * az
+            wz = R[2, 0] * ax + R[2, 1] * ay + R[2, 2] * az
+            col = topo[j, 1]
+            if c[15] == 0.0:
+                dx, dy, dz = px - pos[j, 0], py - pos[j, 1], pz - pos[j, 2]
+                jac[lin, col] = wy * dz - wz * dy
+                jac[lin + 1, col] = wz * dx - wx * dz
+                jac[lin + 2, col] = wx * dy - wy * dx
+                jac[ang, col] = wx
+                jac[ang + 1, col] = wy
+                jac[ang + 2, col] = wz
+            else:
+                jac[lin, col] = wx
+                jac[lin + 1, col] = wy
+                jac[lin + 2, col] = wz
+            j = topo[j, 0]
+
+
+@_jit
+def _cost(tip_pos, targets, W, b, c0, e, we):  # type: ignore[no-untyped-def]
+    """e = tips - targets (flattened), we = W e + b; returns 0.5 e'We + b'e + c0."""
+    m = e.shape[0]
+    nt = tip_pos.shape[0]
+    for k in range(nt):
+        for a in range(3):
+            e[3 * k + a] = tip_pos[k, a] - targets[k, a]
+    cost = c0
+    for r in range(m):
+        acc = 0.0
+        for c in range(m):
+            acc += W[r, c] * e[c]
+        cost += e[r] * (0.5 * acc + b[r])
+        we[r] = acc + b[r]
+    return cost
+
+
+@_jit
+def _cholesky(A, L):  # type: ignore[no-untyped-def]
+    """Lower Cholesky factor of A into L; False if A is not (numerically) positive definite."""
+    n = A.shape[0]
+    for j in range(n):
+        d = A[j, j]
+        for k in range(j):
+            d -= L[j, k] * L[j, k]
+        if not d > 0.0:
+            return False
+        d = math.sqrt(d)
+        L[j, j] = d
+        for i in range(j + 1, n):
+            s = A[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = s / d
+        for i in range(j):
+            L[i, j] = 0.0
+    return True
+
+
+@_jit
+def _cho_solve(L, rhs, x):  # type: ignore[no-untyped-def]
+    n = L.shape[0]
+    for i in range(n):
+        s = rhs[i]
+        for k in range(i):
+            s -= L[i, k] * x[k]
+        x[i] = s / L[i, i]
+    for i in range(n - 1, -1, -1):
+        s = x[i]
+        for k in range(i + 1, n):
+            s -= L[k, i] * x[k]
+        x[i] = s / L[i, i]
+
+
+@_jit
+def solve(  # type: ignore[no-untyped-def]
+    q, lo, hi, targets, W, b, c0, chain, topo, tips, max_iterations, damping, step_tol, err_out
+):
+    """Projected Levenberg-Marquardt on the tip cost from ``q``; returns (cost, iterations).
+
+    Cost ``0.5 e'We + b'e + c0`` with ``e`` the tips minus ``targets`` (k, 3), flattened.
+    Newton's Hessian: Gauss-Newton plus the tips' second derivatives weighted by the residual
+    (``d2 p / dq_i dq_j = a_i x J_j`` for joint ``i`` upstream of ``j``, i.e. ``i <= j`` in
+    q order; out-of-reach targets leave centimetres of residual, where Gauss-Newton alone
+    overshoots). Joints at a bound that the descent direction pushes further out are taken out
+    of the step; steps are clipped to the bounds and to ``MAX_STEP_RAD``. Stops when the cost is
+    below ``COST_DONE``, when a step moves no joint by ``step_tol``, when the cost stalls, or
+    when the quadratic model is accurate and predicts no further useful step. ``q`` is
+    updated in place; ``err_out`` gets the final ``e``.
+    """
+    n = q.shape[0]
+    nt = tips.shape[0]
+    m = 3 * nt
+    nj = chain.shape[0]
+    rot = np.empty((nj, 3, 3))
+    pos = np.empty((nj, 3))
+    tip_pos = np.empty((2, nt, 3))
+    jac = np.empty((2, 2 * m, n))
+    e = np.empty((2, m))
+    we = np.empty((2, m))
+    H = np.empty((n, n))
+    A = np.empty((n, n))
+    L = np.empty((n, n))
+    g = np.empty(n)
+    dq = np.empty(n)
+    q_try = np.empty(n)
+    s = np.empty(n)
+    g1 = np.empty(n)
+    WJ = np.empty((m, n))
+    for i in range(n):
+        q[i] = min(max(q[i], lo[i]), hi[i])
+    cur, alt = 0, 1
+    _kinematics(q, chain, topo, tips, tip_pos[cur], jac[cur], rot, pos)
+    cost = _cost(tip_pos[cur], targets, W, b, c0, e[cur], we[cur])
+    lam = damping
+    iters = 0
+    linearized = False
+    for _ in range(max_iterations):
+        if cost < COST_DONE:
+            break
+        if not linearized:
+            Jt = jac[cur, :m]
+            Ja = jac[cur, m:]
+            r = we[cur]
+            for i in range(n):
+                acc = 0.0
+                for a in range(m):
+                    acc += Jt[a, i] * r[a]
+                g[i] = acc
+            # W Jt
+            for a in range(m):
+                for j in range(n):
+                    acc = 0.0
+                    for c in range(m):
+                        acc += W[a, c] * Jt[c, j]
+                    WJ[a, j] = acc
+            # H[i, j] (i <= j) = Jt_i' W Jt_j + a_i' K Jt_j, K block-diagonal [r_k]x'
+            for i in range(n):
+                for j in range(i, n):
+                    acc = 0.0
+                    for a in range(m):
+                        acc += Jt[a, i] * WJ[a, j]
+                    for k in range(nt):
+                        o = 3 * k
+                        r0, r1, r2 = r[o], r[o + 1], r[o + 2]
+                        a0, a1, a2 = Ja[o, i], Ja[o + 1, i], Ja[o + 2, i]
+                        j0, j1, j2 = Jt[o, j], Jt[o + 1, j], Jt[o + 2, j]
+                        acc += a0 * (r2 * j1 - r1 * j2)
+                        acc += a1 * (r0 * j2 - r2 * j0)
+                        acc += a2 * (r1 * j0 - r0 * j1)
+                    H[i, j] = acc
+                    H[j, i] = acc
+            for i in range(n):
+                if (q[i] <= lo[i] and g[i] > 0.0) or (q[i] >= hi[i] and g[i] < 0.0):
+                    for j in range(n):
+                        H[i, j] = 0.0
+                        H[j, i] = 0.0
+                    H[i, i] = 1.0
+                    g[i] = 0.0
+            linearized = True
+        # Far from the optimum the Hessian may be indefinite: damping until it is not.
+        for i in range(n):
+            for j in range(n):
+                A[i, j] = H[i, j]
+            A[i, i] += lam
+        if not _cholesky(A, L):
+            lam *= 10.0
+            if lam > LAMBDA_MAX:
+                break
+            continue
+        _cho_solve(L, g, dq)
+        big = 0.0
+        for i in range(n):
+            big = max(big, abs(dq[i]))
+        scale = MAX_STEP_RAD / big if big > MAX_STEP_RAD else 1.0
+        smax = 0.0
+        for i in range(n):
+            q_try[i] = min(max(q[i] - dq[i] * scale, lo[i]), hi[i])
+            s[i] = q[i] - q_try[i]
+            smax = max(smax, abs(s[i]))
+        if smax < step_tol:
+            break
+        iters += 1
+        _kinematics(q_try, chain, topo, tips, tip_pos[alt], jac[alt], rot, pos)
+        cost_try = _cost(tip_pos[alt], targets, W, b, c0, e[alt], we[alt])
+        if cost_try <= cost:
+            # Converged when the model is accurate on this step (actual and predicted decrease
+            # within 10 %) and its next step, from the model's gradient at q_try (g - H s,
+            # less components pushing a joint at a bound further out), moves nothing much:
+            # the check the next iteration would make, one evaluation early.
+            gs = 0.0
+            sHs = 0.0
+            for i in range(n):
+                acc = 0.0
+                for j in range(n):
+                    acc += H[i, j] * s[j]
+                g1[i] = g[i] - acc
+                gs += g[i] * s[i]
+                sHs += s[i] * acc
+            predicted = gs - 0.5 * sHs
+            actual = cost - cost_try
+            done = False
+            if abs(actual - predicted) <= 0.1 * actual:
+                for i in range(n):
+                    gi = g1[i]
+                    if (q_try[i] <= lo[i] and gi > 0.0) or (q_try[i] >= hi[i] and gi < 0.0):
+                        g1[i] = 0.0
+                _cho_solve(L, g1, dq)
+                dec = 0.0
+                for i in range(n):
+                    dec += g1[i] * dq[i]
+                done = 0.5 * dec <= COST_REL_TOL * cost_try
+            for i in range(n):
+                q[i] = q_try[i]
+            cur, alt = alt, cur
+            stalled = cost - cost_try <= COST_REL_TOL * cost
+            cost = cost_try
+            lam = max(lam / 3.0, LAMBDA_MIN)
+            linearized = False
+            if stalled or done:
+                break
+        else:
+            lam *= 10.0
+            if lam > LAMBDA_MAX:
+                break
+    for a in range(m):
+        err_out[a] = e[cur, a]
+    return cost, iters
+
+
+@_jit
+def kinematics(q, chain, topo, tips):  # type: ignore[no-untyped-def]
+    """Tip positions (k, 3) and Jacobians (6k, n) at ``q`` (for tests and set-up)."""
+    nj = chain.shape[0]
+    nt = tips.shape[0]
+    tip_pos = np.empty((nt, 3))
+    jac = np.empty((6 * nt, q.shape[0]))
+    _kinematics(q, chain, topo, tips, tip_pos, jac, np.empty((nj, 3, 3)), np.empty((nj, 3)))
+    return tip_pos, jac

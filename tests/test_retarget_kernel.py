@@ -1,0 +1,173 @@
+"""The compiled retargeting kernel against Pinocchio: kinematics, Jacobians and the solve."""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from mirrorlimb import retarget_kernel as kernel
+from mirrorlimb.config import RetargetConfig
+from mirrorlimb.errors import RobotError
+from mirrorlimb.retarget import DexRetargeter
+from mirrorlimb.robots import Robot
+
+SIDES = ("left", "right")
+
+
+def pin_tips(model: pin.Model, q: np.ndarray, fids: tuple[int, ...]) -> tuple[np.ndarray, ...]:
+    """Tip positions (k, 3) and the kernel's Jacobian layout (6k, n), computed by Pinocchio."""
+    data = model.createData()
+    pin.computeJointJacobians(model, data, q)
+    pos = np.array([pin.updateFramePlacement(model, data, f).translation for f in fids])
+    J = [pin.getFrameJacobian(model, data, f, pin.LOCAL_WORLD_ALIGNED) for f in fids]
+    jac = np.vstack([j[:3] for j in J] + [j[3:] for j in J])
+    return pos, jac
+
+
+def random_q(model: pin.Model, rng: np.random.Generator) -> np.ndarray:
+    lo = np.maximum(model.lowerPositionLimit, -3.0)
+    hi = np.minimum(model.upperPositionLimit, 3.0)
+    return rng.uniform(lo, hi)
+
+
+def check_against_pinocchio(model: pin.Model, fids: tuple[int, ...], seed: int) -> None:
+    chain, topo, tips = kernel.chain_from_model(model, fids)
+    rng = np.random.default_rng(seed)
+    for _ in range(25):
+        q = random_q(model, rng)
+        pos, jac = kernel.kinematics(q, chain, topo, tips)
+        pos_ref, jac_ref = pin_tips(model, q, fids)
+        np.testing.assert_allclose(pos, pos_ref, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(jac, jac_ref, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("side", SIDES)
+def test_dex3_kinematics_equal_pinocchio(g1: Robot, side: str) -> None:
+    hand = g1.hand(side)
+    assert hand is not None
+    rt = DexRetargeter(g1.pin_model, hand, RetargetConfig())
+    check_against_pinocchio(rt._m, rt._tip_fids, seed=1)
+
+
+def test_whole_arm_chain_equals_pinocchio(g1: Robot) -> None:
+    """Long chains with rotated placements: the G1's reduced model, tips at the wrists."""
+    model = g1.pin_model
+    fids = tuple(int(model.getFrameId(a.ee_frame)) for a in g1.arms)
+    check_against_pinocchio(model, fids, seed=2)
+
+
+def test_unaligned_and_prismatic_joints_equal_pinocchio() -> None:
+    rng = np.random.default_rng(3)
+    model = pin.Model()
+
+    def placement() -> pin.SE3:
+        return pin.SE3(pin.exp3(rng.normal(size=3)), rng.normal(scale=0.05, size=3))
+
+    joints = [
+        pin.JointModelRevoluteUnaligned(*rng.normal(size=3)),
+        pin.JointModelPrismaticUnaligned(*rng.normal(size=3)),
+        pin.JointModelPX(),
+        pin.JointModelRY(),
+        pin.JointModelRevoluteUnaligned(*rng.normal(size=3)),
+    ]
+    parent = 0
+    for k, jm in enumerate(joints):
+        parent = model.addJoint(parent, jm, placement(), f"j{k}")
+        model.appendBodyToJoint(parent, pin.Inertia.Random(), pin.SE3.Identity())
+    # a branch off the second joint, so two tips share part of their chain
+    side = model.addJoint(2, pin.JointModelRZ(), placement(), "side")
+    model.lowerPositionLimit[:] = -1.0
+    model.upperPositionLimit[:] = 1.0
+    f_end = model.addFrame(pin.Frame("end", parent, 0, placement(), pin.FrameType.OP_FRAME))
+    f_side = model.addFrame(pin.Frame("side_tip", side, 0, placement(), pin.FrameType.OP_FRAME))
+    check_against_pinocchio(model, (f_end, f_side), seed=4)
+
+
+def test_unsupported_joint_and_tip_on_the_world_are_refused() -> None:
+    model = pin.Model()
+    j = model.addJoint(0, pin.JointModelSpherical(), pin.SE3.Identity(), "ball")
+    f = model.addFrame(pin.Frame("tip", j, 0, pin.SE3.Identity(), pin.FrameType.OP_FRAME))
+    with pytest.raises(RobotError, match="JointModelSpherical"):
+        kernel.chain_from_model(model, (f,))
+    model = pin.Model()
+    model.addJoint(0, pin.JointModelRZ(), pin.SE3.Identity(), "hinge")
+    f = model.addFrame(pin.Frame("fixed", 0, 0, pin.SE3.Identity(), pin.FrameType.OP_FRAME))
+    with pytest.raises(RobotError, match="not moved by any joint"):
+        kernel.chain_from_model(model, (f,))
+
+
+@pytest.mark.parametrize("side", SIDES)
+def test_solve_reaches_reachable_tips_within_limits(g1: Robot, side: str) -> None:
+    hand = g1.hand(side)
+    assert hand is not None
+    rt = DexRetargeter(g1.pin_model, hand, RetargetConfig())
+    model = rt._m
+    chain, topo, tips = kernel.chain_from_model(model, rt._tip_fids)
+    lo = np.array(model.lowerPositionLimit)
+    hi = np.array(model.upperPositionLimit)
+    rng = np.random.default_rng(5)
+    err = np.zeros(9)
+    W, b = np.eye(9), np.zeros(9)
+    worst = []
+    for _ in range(20):
+        q_goal = random_q(model, rng)
+        targets, _ = kernel.kinematics(q_goal, chain, topo, tips)
+        q = np.clip(q_goal + rng.normal(scale=0.1, size=q_goal.size), lo, hi)  # local
+        cost, iters = kernel.solve(
+            q, lo, hi, targets, W, b, 0.0, chain, topo, tips, 50, 1e-4, 1e-9, err
+        )
+        assert np.all(q >= lo) and np.all(q <= hi)
+        assert 0 < iters <= 50
+        reached, _ = kernel.kinematics(q, chain, topo, tips)
+        # the error it reports is the pose it returns, and it is small
+        np.testing.assert_allclose(err, (reached - targets).reshape(9), atol=1e-15)
+        assert cost == pytest.approx(0.5 * float(err @ err), abs=1e-18)
+        worst.append(float(np.abs(err).max()))
+    # the stopping rules are relative (a stalled decrease ends the solve): near a singular
+    # finger that can leave a fraction of a millimetre
+    assert max(worst) < 5e-4
+    assert float(np.median(worst)) < 5e-5
+
+
+def test_solve_stays_in_limits_when_targets_are_beyond_them(g1: Robot) -> None:
+    hand = g1.hand("left")
+    assert hand is not None
+    rt = DexRetargeter(g1.pin_model, hand, RetargetConfig())
+    model = rt._m
+    chain, topo, tips = kernel.chain_from_model(model, rt._tip_fids)
+    lo = np.array(model.lowerPositionLimit)
+    hi = np.array(model.upperPositionLimit)
+    # the tips of a pose 0.5 rad past every upper limit: the answer is at the limits
+    targets, _ = kernel.kinematics(hi + 0.5, chain, topo, tips)
+    q = 0.5 * (lo + hi)
+    err = np.zeros(9)
+    cost0 = 0.5 * float(np.sum((kernel.kinematics(q, chain, topo, tips)[0] - targets) ** 2))
+    cost, _ = kernel.solve(
+        q, lo, hi, targets, np.eye(9), np.zeros(9), 0.0, chain, topo, tips, 30, 1e-4, 1e-6, err
+    )
+    assert np.all(q >= lo) and np.all(q <= hi)
+    assert cost < 0.5 * cost0
+    assert int(np.sum(np.isclose(q, hi) | np.isclose(q, lo))) >= 1
+
+
+def test_solve_without_iterations_only_measures(g1: Robot) -> None:
+    hand = g1.hand("right")
+    assert hand is not None
+    rt = DexRetargeter(g1.pin_model, hand, RetargetConfig())
+    model = rt._m
+    chain, topo, tips = kernel.chain_from_model(model, rt._tip_fids)
+    lo = np.array(model.lowerPositionLimit)
+    hi = np.array(model.upperPositionLimit)
+    q = 0.5 * (lo + hi)
+    q0 = q.copy()
+    targets = np.zeros((3, 3))
+    err = np.zeros(9)
+    cost, iters = kernel.solve(
+        q, lo, hi, targets, np.eye(9), np.zeros(9), 0.25, chain, topo, tips, 0, 1e-4, 1e-6, err
+    )
+    pos, _ = kernel.kinematics(q0, chain, topo, tips)
+    assert iters == 0
+    np.testing.assert_array_equal(q, q0)
+    np.testing.assert_allclose(err, pos.reshape(9), atol=1e-15)
+    assert cost == pytest.approx(0.25 + 0.5 * float(pos.reshape(9) @ pos.reshape(9)))
