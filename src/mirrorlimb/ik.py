@@ -39,8 +39,8 @@ from typing import NamedTuple
 
 import numpy as np
 import pinocchio as pin
-from scipy.linalg import lapack  # type: ignore[import-untyped]
 
+from mirrorlimb import kernels
 from mirrorlimb.config import IkConfig
 from mirrorlimb.errors import RobotError
 from mirrorlimb.robot_spec import ArmSpec
@@ -56,18 +56,10 @@ _RESTART_ACCEPT_RATIO = 0.25
 _SEED_LIBRARY = 256
 _SEED_MARGIN = 0.05
 _SEED_RNG = 20260613
-_LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+_ik_descend = kernels.ik_descend
 # At a converged tick, a posture step is still taken while it would move the arm by more than
 # this (squared 2-norm, rad^2).
 _POSTURE_SETTLED_RAD2 = 1e-8
-
-
-def _dposv(H: F64, b: F64) -> F64:
-    """Solve H x = b for a symmetric positive definite H (LAPACK, no checks); H is spoiled."""
-    _, x, info = lapack.dposv(H, b, overwrite_a=1, overwrite_b=0)
-    if info != 0:
-        x = np.linalg.lstsq(H, b, rcond=None)[0]
-    return np.asarray(x, dtype=np.float64)
 
 
 class ArmTarget(NamedTuple):
@@ -114,6 +106,7 @@ class _Arm:
         self.frame_id = int(model.getFrameId(spec.ee_frame))
         q_idx: list[int] = []
         v_idx: list[int] = []
+        joint_ids: list[int] = []
         for jn in spec.joint_names:
             if not model.existJointName(jn):
                 raise RobotError(f"arm {spec.name}: joint {jn!r} is not in the model")
@@ -126,12 +119,17 @@ class _Arm:
                 )
             q_idx.append(joint.idx_q)
             v_idx.append(joint.idx_v)
+            joint_ids.append(int(jid))
         n = len(q_idx)
         if n == 0:
             raise RobotError(f"arm {spec.name}: no joints")
         self.n = n
         self.q_idx = np.asarray(q_idx, dtype=np.intp)
         self.v_idx = np.asarray(v_idx, dtype=np.intp)
+        # The compiled descent's tables: the model's joints, Jacobian columns for this arm's.
+        self.chain, self.topo, self.tips = kernels.chain_from_model(
+            model, (self.frame_id,), {jid: k for k, jid in enumerate(joint_ids)}
+        )
         self.lo = np.asarray(model.lowerPositionLimit, dtype=np.float64)[self.q_idx].copy()
         self.hi = np.asarray(model.upperPositionLimit, dtype=np.float64)[self.q_idx].copy()
         if not (np.all(np.isfinite(self.lo)) and np.all(np.isfinite(self.hi))):
@@ -171,28 +169,10 @@ class _Arm:
         # Scratch (allocated once).
         self.p_t = np.zeros(3)
         self.R_t = np.eye(3)
-        self.J = np.zeros((6, n))  # scratch for the rotation rows
-        self.A = np.zeros((6, n))  # weighted error Jacobian
-        self.Am = np.zeros((6, n))  # A with fixed (active) columns zeroed
-        self.e = np.zeros(6)  # weighted error
-        self.H = np.zeros((6, 6), order="F")  # LAPACK factorises it in place
-        self.H_diag = self.H.reshape(-1, order="F")[::7]  # view of the diagonal
-        self.rhs = np.zeros((6, 2), order="F")
-        self.free = np.ones(n)
-        self.fixed_dq = np.zeros(n)
-        self.z = np.zeros(n)
-        self.dq = np.zeros(n)
-        self.q = np.zeros(n)
+        self.e = np.zeros(6)
+        self.A = np.zeros((6, n))
         self.best_q = np.zeros(n)
-        self.tmp6 = np.zeros(6)
         self.tmpn = np.zeros(n)
-        self.qn = np.zeros(n)
-        self.M = np.eye(3)
-        self.J_full = np.zeros((6, model.nv))
-        self.z0 = np.zeros(n)
-        self.over = np.zeros(n, dtype=bool)
-        self.under = np.zeros(n, dtype=bool)
-        self.hit = np.zeros(n, dtype=bool)
         # Recovery state across ticks.
         self.seed_cursor = 0
         self.exhausted = False
@@ -236,9 +216,23 @@ class ArmIK:
                 arm.lib_p[k] = oMf.translation
                 arm.lib_R[k] = oMf.rotation
         self._w_rot = 0.0 if cfg.position_only else float(cfg.orientation_weight)
+        self._posture_weight = float(cfg.posture_weight)
+        self._damping = float(cfg.damping)
+        self._max_step = float(cfg.max_step_rad)
+        self._tol_m = float(cfg.tolerance_m)
+        self._tol_rad = float(cfg.tolerance_rad)
         self._q = np.zeros(model.nq)
         self._lo_model = np.asarray(model.lowerPositionLimit, dtype=np.float64).copy()
         self._hi_model = np.asarray(model.upperPositionLimit, dtype=np.float64).copy()
+        # the joints' world poses as the last descent left them (kernels scratch)
+        self._rot = np.zeros((model.njoints - 1, 3, 3))
+        self._pos = np.zeros((model.njoints - 1, 3))
+        # Compile (or load) the descent for exactly these argument types now, not in a tick.
+        for arm in self._arms.values():
+            q_try = q_ref.copy()
+            arm.p_t[:] = arm.lib_p[0]
+            arm.R_t[:] = arm.lib_R[0]
+            self._descend(arm, q_try, 1)
 
     @property
     def arm_names(self) -> tuple[str, ...]:
@@ -293,142 +287,48 @@ class ArmIK:
         row weighting); exposed for tests and tools.
         """
         a = self._arms[arm]
-        a.p_t[:] = target.pos_m
-        a.R_t[:] = matrix_from_xyzw(np.asarray(target.quat_xyzw, dtype=np.float64))
+        p_t = np.array(target.pos_m, dtype=np.float64)
+        R_t = matrix_from_xyzw(np.asarray(target.quat_xyzw, dtype=np.float64))
         q = np.array(q_rad, dtype=np.float64)
-        self._evaluate(a, q, 1.0)
-        self._linearize(a, 1.0)
+        kernels.pose_error(
+            q, p_t, R_t, a.chain, a.topo, a.tips, 1.0, a.e, a.A, self._rot, self._pos
+        )
         return a.e.copy(), a.A.copy()
 
     # ------------------------------------------------------------------ internals
 
-    def _evaluate(self, a: _Arm, q: F64, w_rot: float) -> tuple[float, float, float]:
-        """Pose error at ``q`` into a.e (weighted); return (weighted cost, pos m, rot rad).
-
-        Also leaves the frame Jacobian and ``R_t R^T`` for :meth:`_linearize`.
-        """
-        a.J_full = pin.computeFrameJacobian(self.model, self.data, q, a.frame_id, _LWA)
-        oMf = self.data.oMf[a.frame_id]
-        e = a.e
-        np.subtract(oMf.translation, a.p_t, out=e[:3])
-        np.matmul(a.R_t, oMf.rotation.T, out=a.M)  # R_t R^T
-        r = pin.log3(a.M)
-        ex, ey, ez = e[0], e[1], e[2]
-        rx, ry, rz = r[0], r[1], r[2]
-        pos2 = float(ex * ex + ey * ey + ez * ez)
-        rot2 = float(rx * rx + ry * ry + rz * rz)
-        np.multiply(r, -w_rot, out=e[3:])
-        return pos2 + w_rot * w_rot * rot2, math.sqrt(pos2), math.sqrt(rot2)
-
-    def _linearize(self, a: _Arm, w_rot: float) -> None:
-        """a.A = weighted de/dq (6, n) at the last evaluated q: [J_lin ; Jlog3(R_t R^T) J_ang]."""
-        A = a.A
-        np.take(a.J_full, a.v_idx, axis=1, out=A)
-        # e_rot = -log3(R_t R^T) moves by Jlog3(R_t R^T) J_ang dq
-        np.matmul(pin.Jlog3(a.M), A[3:], out=a.J[3:])
-        np.multiply(a.J[3:], w_rot, out=A[3:])
-
-    def _converged(self, pos_err: float, rot_err: float) -> bool:
-        # orientation_weight 0 means position only, whatever position_only says
-        return pos_err <= self.cfg.tolerance_m and (
-            self._w_rot == 0.0 or rot_err <= self.cfg.tolerance_rad
-        )
-
-    def _step(self, a: _Arm, q_arm: F64, cost: float, posture: bool) -> None:
-        """One limit-aware damped step on ``q_arm`` (in place), inside the limits.
-
-        Task: minimise |e + A dq|^2 + lambda |dq|^2 over the free joints; posture: the pull
-        ``posture_weight (rest - q)`` minus its part in the row space of the free columns
-        (the damped null-space projection, with the same factorisation). The step's 2-norm is
-        capped at ``max_step_rad``. A joint whose step would cross a bound is fixed at the
-        bound and the step is re-solved for the others (at most n times).
-        """
-        cfg = self.cfg
-        lam = cfg.damping + cost
-        if posture and cfg.posture_weight > 0.0:
-            np.subtract(a.rest, q_arm, out=a.z0)
-            a.z0 *= cfg.posture_weight
-        else:
-            a.z0.fill(0.0)
-        z = a.z0  # first pass: every joint free
-        Am = a.A
-        dq = a.dq
-        qn = a.qn
-        rhs = a.rhs
-        max2 = cfg.max_step_rad * cfg.max_step_rad
-        for k in range(a.n + 1):
-            np.matmul(Am, Am.T, out=a.H)
-            a.H_diag += lam
-            # rhs0: wanted change of e (-e) minus what the joints fixed at a bound already do.
-            if k == 0:
-                np.negative(a.e, out=rhs[:, 0])
-            else:
-                np.matmul(a.A, a.fixed_dq, out=a.tmp6)
-                a.tmp6 += a.e
-                np.negative(a.tmp6, out=rhs[:, 0])
-            np.matmul(Am, z, out=rhs[:, 1])
-            y = _dposv(a.H, rhs)
-            np.subtract(y[:, 0], y[:, 1], out=a.tmp6)
-            np.matmul(Am.T, a.tmp6, out=dq)
-            dq += z
-            if k > 0:
-                dq += a.fixed_dq
-            step2 = float(np.dot(dq, dq))
-            if step2 > max2:
-                dq *= math.sqrt(max2 / step2)
-            np.add(q_arm, dq, out=qn)
-            np.greater(qn, a.hi, out=a.over)
-            np.less(qn, a.lo, out=a.under)
-            np.logical_or(a.over, a.under, out=a.hit)
-            if not a.hit.any():
-                if k == 0:
-                    q_arm[:] = qn  # inside the limits already
-                    return
-                break
-            if k == 0:
-                a.free.fill(1.0)
-                a.fixed_dq.fill(0.0)
-                Am = a.Am
-                z = a.z
-            a.free[a.hit] = 0.0
-            np.subtract(a.hi, q_arm, out=a.tmpn)
-            np.copyto(a.fixed_dq, a.tmpn, where=a.over)
-            np.subtract(a.lo, q_arm, out=a.tmpn)
-            np.copyto(a.fixed_dq, a.tmpn, where=a.under)
-            np.multiply(a.A, a.free, out=Am)
-            np.multiply(a.z0, a.free, out=z)
-        # exact limits (the active set keeps qn inside up to rounding; the cap may not)
-        np.maximum(qn, a.lo, out=qn)
-        np.minimum(qn, a.hi, out=q_arm)
-
     def _descend(self, a: _Arm, q: F64, max_iter: int) -> tuple[bool, float, float, float, int]:
-        """Iterate from ``q`` (model vector, arm part updated in place).
+        """Iterate from ``q`` (model vector, arm part updated in place; compiled:
+        :func:`mirrorlimb.kernels.ik_descend`).
 
-        Returns (converged, weighted cost, pos err, rot err, steps taken).
+        Per step: error ``e = [p - p_t ; -w log3(R_t R^T)]`` and its Jacobian, a damped
+        (``damping + |e|^2``) least-squares step over the free joints with the posture pull in
+        the null space, a joint whose step would cross a bound fixed at it and the step
+        re-solved. Returns (converged, weighted cost, pos err, rot err, steps taken).
         """
-        q_arm = a.q
-        np.take(q, a.q_idx, out=q_arm)
-        w = self._w_rot
-        pw = self.cfg.posture_weight
-        steps = 0
-        cost, pos_err, rot_err = self._evaluate(a, q, w)
-        while True:
-            conv = self._converged(pos_err, rot_err)
-            if steps >= max_iter:
-                break
-            if conv:
-                # Converged: one more step only if the posture pull would still move the elbow.
-                if steps > 0 or pw == 0.0:
-                    break
-                np.subtract(a.rest, q_arm, out=a.tmpn)
-                if float(np.dot(a.tmpn, a.tmpn)) * pw * pw < _POSTURE_SETTLED_RAD2:
-                    break
-            self._linearize(a, w)
-            self._step(a, q_arm, cost, posture=True)
-            q[a.q_idx] = q_arm
-            steps += 1
-            cost, pos_err, rot_err = self._evaluate(a, q, w)
-        return conv, cost, pos_err, rot_err, steps
+        conv, cost, pos_err, rot_err, steps = _ik_descend(
+            q,
+            a.q_idx,
+            a.lo,
+            a.hi,
+            a.rest,
+            a.p_t,
+            a.R_t,
+            a.chain,
+            a.topo,
+            a.tips,
+            self._w_rot,
+            self._posture_weight,
+            self._damping,
+            self._max_step,
+            self._tol_m,
+            self._tol_rad,
+            _POSTURE_SETTLED_RAD2,
+            max_iter,
+            self._rot,
+            self._pos,
+        )
+        return bool(conv), float(cost), float(pos_err), float(rot_err), int(steps)
 
     def _set_target(self, a: _Arm, target: ArmTarget) -> bool:
         """Load the target into a's buffers; False when it is not finite / not a rotation."""
@@ -483,7 +383,7 @@ class ArmIK:
                 turned = float(np.linalg.norm(pin.log3(a.R_t @ a.exhausted_R.T)))
                 if moved > _REARM_POS_M or turned > _REARM_ROT_RAD:
                     a.exhausted = False
-            shoulder = self.data.oMi[a.first_jid].translation
+            shoulder = self._pos[a.first_jid - 1]  # where the last descent put it
             out_of_reach = float(np.linalg.norm(a.p_t - shoulder)) > a.reach_m
             if not a.exhausted and not out_of_reach:
                 res, used = self._restart(a, q, cost)

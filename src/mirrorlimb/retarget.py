@@ -34,7 +34,7 @@ from typing import NamedTuple
 import numpy as np
 import pinocchio as pin
 
-from mirrorlimb import retarget_kernel as kernel
+from mirrorlimb import kernels as kernel
 from mirrorlimb.config import RetargetConfig
 from mirrorlimb.errors import RobotError
 from mirrorlimb.robot_spec import HandSpec
@@ -305,7 +305,7 @@ class DexRetargeter:
         self._closure_q = self.open_q_rad.copy()
         # Compile (or load) the kernel for exactly these argument types now, not in a tick.
         q0 = self._q.copy()
-        self._targets[:] = self._tip_table[:, 1:]
+        self._targets[:] = self._tip_table[:, 1:4]
         self._solve()
         self._q[:] = q0
         self._err_out[:] = 0.0
@@ -590,7 +590,7 @@ class DexRetargeter:
         )
 
     def _solve(self) -> tuple[float, int]:
-        """Projected Levenberg-Marquardt from ``self._q`` (compiled: :mod:`retarget_kernel`).
+        """Projected Levenberg-Marquardt from ``self._q`` (compiled: :mod:`kernels`).
 
         Returns (cost, iterations); leaves the solution in ``self._q`` and its tip errors in
         ``self._err_out``.

@@ -6,7 +6,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from mirrorlimb import retarget_kernel as kernel
+from mirrorlimb import kernels as kernel
 from mirrorlimb.config import RetargetConfig
 from mirrorlimb.errors import RobotError
 from mirrorlimb.retarget import DexRetargeter

@@ -1,19 +1,21 @@
-"""Compiled inner loop of :class:`~mirrorlimb.retarget.DexRetargeter`.
+"""Compiled inner loops: the hand retargeter's solve and the arm IK's descent (numba).
 
-A hand's fingers are a few short chains of 1-DoF joints, and the optimiser needs the three
-fingertip positions and their Jacobians a few times per frame. Pinocchio computes those in
-microseconds, but each call, and each numpy operation of the Levenberg-Marquardt step around it,
-costs about as much again in Python: per hand and frame the loop was ~90 % interpreter glue.
-Here the kinematics and the whole projected LM solve are one function compiled by numba.
+A hand's fingers are a few short chains of 1-DoF joints and an arm is one chain of seven; each
+optimiser needs the tip poses and their Jacobians a few times per solve. Pinocchio computes those
+in microseconds, but each call, and each numpy operation of the step around it, costs about as
+much again in Python: per hand or arm and tick the loops were ~90 % interpreter glue. Here the
+kinematics and the iterations are compiled by numba; the callers (:mod:`mirrorlimb.retarget`,
+:mod:`mirrorlimb.ik`) keep the set-up, the seeds and the restart logic.
 
-The chain is read out of the Pinocchio hand model (:func:`chain_from_model`): each joint's
-parent, placement, axis and kind (revolute or prismatic). The kinematics follow Pinocchio's
+The chain is read out of the Pinocchio model (:func:`chain_from_model`): each joint's parent,
+placement, axis and kind (revolute or prismatic). The kinematics follow Pinocchio's
 conventions exactly (``oMi[j] = oMi[parent] * jointPlacement[j] * M_joint(q)``; Jacobians
 ``LOCAL_WORLD_ALIGNED`` at the tip frame), and the tests check them against Pinocchio itself.
 
-Compiled on first use (~4 s) and cached on disk (numba's cache: next to this file, else in the
-user's cache directory; ~0.3 s to load). ``DexRetargeter`` makes its first call when it is
-built, with the very argument types of the control loop, so no tick ever waits for the compiler.
+Compiled on first use (~10 s) and cached on disk (numba's cache: next to this file, else in the
+user's cache directory; well under a second to load). The retargeter and the IK make their
+first call when they are built, with the very argument types of the control loop, so no tick
+ever waits for the compiler.
 """
 
 from __future__ import annotations
@@ -47,26 +49,31 @@ PRISMATIC = 1
 # Columns of the float chain table: placement rotation (row-major), translation, axis, kind.
 _ROT, _POS, _AXIS, _KIND = slice(0, 9), slice(9, 12), slice(12, 15), 15
 CHAIN_COLS = 16
+# Columns of the tip table: kernel joint index, offset (3), rotation (row-major, 9).
+TIP_COLS = 13
 
 _AXES = {"X": (1.0, 0.0, 0.0), "Y": (0.0, 1.0, 0.0), "Z": (0.0, 0.0, 1.0)}
 
 
 def chain_from_model(
-    model: pin.Model, tip_frame_ids: tuple[int, ...]
+    model: pin.Model,
+    tip_frame_ids: tuple[int, ...],
+    columns: dict[int, int] | None = None,
 ) -> tuple[F64, np.ndarray[Any, np.dtype[np.int64]], F64]:
-    """The kernel's description of ``model``'s joints and the tips in ``tip_frame_ids``.
+    """The kernels' description of ``model``'s joints and the tips in ``tip_frame_ids``.
 
     Returns ``chain`` (nj, 16) floats (placement rotation row-major, translation, joint axis,
-    kind), ``topo`` (nj, 2) ints (parent kernel index or -1 for the model's root, index in
-    q), and ``tips`` (k, 4) floats (kernel index of the tip's joint, tip offset in that joint's
-    frame). Kernel joint ``i`` is Pinocchio joint ``i + 1``. Raises ``RobotError`` for a joint
-    the kernel does not know (only 1-DoF revolute and prismatic joints), or a tip frame that is
-    not on a joint, or has a rotation-only offset that the kernel would drop (it never does:
-    only the tip's position is used).
+    kind), ``topo`` (nj, 3) ints (parent kernel index or -1 for the model's root, index in q,
+    Jacobian column or -1 for none), and ``tips`` (k, 13) floats (kernel index of the tip's
+    joint, the tip frame's placement in that joint's frame: translation, rotation row-major).
+    Kernel joint ``i`` is Pinocchio joint ``i + 1``. ``columns`` maps Pinocchio joint ids to
+    Jacobian columns (joints not in it get none); by default a joint's column is its q index.
+    Raises ``RobotError`` for a joint the kernels do not know (only 1-DoF revolute and
+    prismatic joints) or a tip frame that no joint moves.
     """
     nj = model.njoints - 1
     chain = np.zeros((nj, CHAIN_COLS))
-    topo = np.zeros((nj, 2), dtype=np.int64)
+    topo = np.zeros((nj, 3), dtype=np.int64)
     for j in range(1, model.njoints):
         jm = model.joints[j]
         name = jm.shortname()
@@ -80,8 +87,8 @@ def chain_from_model(
             kind, axis = PRISMATIC, tuple(np.asarray(jm.extract().axis, dtype=float))
         else:
             raise RobotError(
-                f"joint {model.names[j]!r} is a {name}; hand retargeting supports 1-DoF revolute"
-                " and prismatic joints"
+                f"joint {model.names[j]!r} is a {name}; the kinematics kernels support 1-DoF"
+                " revolute and prismatic joints"
             )
         a = np.asarray(axis, dtype=float)
         a = a / np.linalg.norm(a)
@@ -92,13 +99,18 @@ def chain_from_model(
         chain[j - 1, _KIND] = kind
         topo[j - 1, 0] = int(model.parents[j]) - 1
         topo[j - 1, 1] = int(model.idx_qs[j])
-    tips = np.zeros((len(tip_frame_ids), 4))
+        if columns is None:
+            topo[j - 1, 2] = int(model.idx_qs[j])
+        else:
+            topo[j - 1, 2] = columns.get(j, -1)
+    tips = np.zeros((len(tip_frame_ids), TIP_COLS))
     for k, fid in enumerate(tip_frame_ids):
         frame = model.frames[fid]
         if int(frame.parentJoint) == 0:
             raise RobotError(f"tip frame {frame.name!r} is not moved by any joint")
         tips[k, 0] = int(frame.parentJoint) - 1
-        tips[k, 1:] = np.asarray(frame.placement.translation)
+        tips[k, 1:4] = np.asarray(frame.placement.translation)
+        tips[k, 4:13] = np.asarray(frame.placement.rotation).reshape(9)
     return chain, topo, tips
 
 
@@ -115,8 +127,8 @@ def _kinematics(q, chain, topo, tips, tip_pos, jac, rot, pos):  # type: ignore[n
     """Tip positions (k, 3) and Jacobians (k*6, n) at ``q`` into ``tip_pos`` and ``jac``.
 
     ``jac`` rows 0 .. 3k-1 are the tips' linear Jacobians (tip by tip), rows 3k .. 6k-1 their
-    angular ones (the world axes of the tip's revolute joints). ``rot`` (nj, 3, 3) and
-    ``pos`` (nj, 3) are scratch: each joint's world pose.
+    angular ones (the world axes of the tip's revolute joints); column ``topo[j, 2]`` per
+    joint. ``rot`` (nj, 3, 3) and ``pos`` (nj, 3) receive each joint's world pose.
     """
     nj = chain.shape[0]
     for j in range(nj):
@@ -190,8 +202,10 @@ def _kinematics(q, chain, topo, tips, tip_pos, jac, rot, pos):  # type: ignore[n
             wx = R[0, 0] * ax + R[0, 1] * ay + R[0, 2] * az
             wy = R[1, 0] * ax + R[1, 1] * ay + R[1, 2] * az
             wz = R[2, 0] * ax + R[2, 1] * ay + R[2, 2] * az
-            col = topo[j, 1]
-            if c[15] == 0.0:
+            col = topo[j, 2]
+            if col < 0:
+                pass
+            elif c[15] == 0.0:
                 dx, dy, dz = px - pos[j, 0], py - pos[j, 1], pz - pos[j, 2]
                 jac[lin, col] = wy * dz - wz * dy
                 jac[lin + 1, col] = wz * dx - wx * dz
@@ -426,3 +440,271 @@ def kinematics(q, chain, topo, tips):  # type: ignore[no-untyped-def]
     jac = np.empty((6 * nt, q.shape[0]))
     _kinematics(q, chain, topo, tips, tip_pos, jac, np.empty((nj, 3, 3)), np.empty((nj, 3)))
     return tip_pos, jac
+
+
+# --- arm IK ----------------------------------------------------------------------------------
+
+
+@_jit
+def _log3(M, r):  # type: ignore[no-untyped-def]
+    """Rotation vector of the rotation matrix ``M`` into ``r`` (3,); returns its angle.
+
+    The angle from atan2 (well conditioned everywhere); near pi the axis from the symmetric
+    part of ``M`` (the antisymmetric part vanishes there), its sign from the antisymmetric one.
+    """
+    vx = M[2, 1] - M[1, 2]
+    vy = M[0, 2] - M[2, 0]
+    vz = M[1, 0] - M[0, 1]
+    s2 = math.sqrt(vx * vx + vy * vy + vz * vz)  # 2 sin(theta)
+    c = 0.5 * (M[0, 0] + M[1, 1] + M[2, 2] - 1.0)
+    th = math.atan2(0.5 * s2, c)
+    if th < math.pi - 1e-2:
+        # theta / (2 sin theta), with its series near 0
+        t = 0.5 + th * th / 12.0 if th < 1e-4 else th / s2
+        r[0], r[1], r[2] = t * vx, t * vy, t * vz
+        return th
+    oc = 1.0 - c
+    d0 = max((M[0, 0] - c) / oc, 0.0)
+    d1 = max((M[1, 1] - c) / oc, 0.0)
+    d2 = max((M[2, 2] - c) / oc, 0.0)
+    if d0 >= d1 and d0 >= d2:
+        a0 = math.sqrt(d0)
+        a1 = (M[0, 1] + M[1, 0]) / (2.0 * oc * a0)
+        a2 = (M[0, 2] + M[2, 0]) / (2.0 * oc * a0)
+    elif d1 >= d2:
+        a1 = math.sqrt(d1)
+        a0 = (M[0, 1] + M[1, 0]) / (2.0 * oc * a1)
+        a2 = (M[1, 2] + M[2, 1]) / (2.0 * oc * a1)
+    else:
+        a2 = math.sqrt(d2)
+        a0 = (M[0, 2] + M[2, 0]) / (2.0 * oc * a2)
+        a1 = (M[1, 2] + M[2, 1]) / (2.0 * oc * a2)
+    n = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+    if a0 * vx + a1 * vy + a2 * vz < 0.0:
+        n = -n
+    r[0], r[1], r[2] = th * a0 / n, th * a1 / n, th * a2 / n
+    return th
+
+
+@_jit
+def _jlog3(th, r, J):  # type: ignore[no-untyped-def]
+    """d log3(R exp(w)) / dw at w = 0 (3, 3) into ``J``, for ``r = log3(R)`` of angle ``th``.
+
+    ``J = c r r' + d I + [r]x / 2`` with ``d = (th / 2) cot(th / 2)`` and
+    ``c = (1 - d) / th^2`` (series near 0), the inverse right Jacobian of SO(3).
+    """
+    if th < 1e-4:
+        c = 1.0 / 12.0 + th * th / 720.0
+        d = 1.0 - th * th / 12.0
+    else:
+        d = 0.5 * th / math.tan(0.5 * th)
+        c = (1.0 - d) / (th * th)
+    rx, ry, rz = r[0], r[1], r[2]
+    J[0, 0] = c * rx * rx + d
+    J[0, 1] = c * rx * ry - 0.5 * rz
+    J[0, 2] = c * rx * rz + 0.5 * ry
+    J[1, 0] = c * ry * rx + 0.5 * rz
+    J[1, 1] = c * ry * ry + d
+    J[1, 2] = c * ry * rz - 0.5 * rx
+    J[2, 0] = c * rz * rx - 0.5 * ry
+    J[2, 1] = c * rz * ry + 0.5 * rx
+    J[2, 2] = c * rz * rz + d
+
+
+@_jit
+def pose_error(q, p_t, R_t, chain, topo, tips, w_rot, e, A, rot, pos):  # type: ignore[no-untyped-def]
+    """Wrist pose error and its Jacobian at ``q`` (the whole model's q).
+
+    ``e`` (6,) = [p - p_t ; -w_rot log3(R_t R')] and ``A`` (6, n) = de/dq over the Jacobian
+    columns of ``topo`` (the arm's joints): ``[J_lin ; w_rot Jlog3(R_t R') J_ang]``, for the
+    first tip of ``tips`` (the wrist frame). ``rot``/``pos`` receive the joints' world poses.
+    Returns (weighted squared error, position error m, rotation error rad).
+    """
+    n = A.shape[1]
+    tip_pos = np.empty((1, 3))
+    jac = np.empty((6, n))
+    _kinematics(q, chain, topo, tips[:1], tip_pos, jac, rot, pos)
+    j = int(tips[0, 0])
+    Rj = rot[j]
+    f = tips[0]
+    R = np.empty((3, 3))
+    for i in range(3):
+        for k in range(3):
+            R[i, k] = Rj[i, 0] * f[4 + k] + Rj[i, 1] * f[7 + k] + Rj[i, 2] * f[10 + k]
+    M = np.empty((3, 3))  # R_t R'
+    for i in range(3):
+        for k in range(3):
+            M[i, k] = R_t[i, 0] * R[k, 0] + R_t[i, 1] * R[k, 1] + R_t[i, 2] * R[k, 2]
+    r = np.empty(3)
+    th = _log3(M, r)
+    pos2 = 0.0
+    for i in range(3):
+        e[i] = tip_pos[0, i] - p_t[i]
+        pos2 += e[i] * e[i]
+        e[3 + i] = -w_rot * r[i]
+    rot2 = r[0] * r[0] + r[1] * r[1] + r[2] * r[2]
+    Jl = np.empty((3, 3))
+    _jlog3(th, r, Jl)
+    for c in range(n):
+        A[0, c] = jac[0, c]
+        A[1, c] = jac[1, c]
+        A[2, c] = jac[2, c]
+        w0, w1, w2 = jac[3, c], jac[4, c], jac[5, c]
+        for i in range(3):
+            A[3 + i, c] = w_rot * (Jl[i, 0] * w0 + Jl[i, 1] * w1 + Jl[i, 2] * w2)
+    return pos2 + w_rot * w_rot * rot2, math.sqrt(pos2), math.sqrt(rot2)
+
+
+@_jit
+def _ik_step(q_arm, lo, hi, rest, A, e, cost, posture_weight, damping, max_step):  # type: ignore[no-untyped-def]
+    """One limit-aware damped step on ``q_arm`` (in place), inside the limits.
+
+    Task: minimise ``|e + A dq|^2 + lambda |dq|^2`` over the free joints, ``lambda = damping +
+    cost``; posture: the pull ``posture_weight (rest - q)`` minus its part in the row space of
+    the free columns (the damped null-space projection, with the same factorisation). The
+    step's 2-norm is capped at ``max_step``. A joint whose step would cross a bound is fixed at
+    the bound and the step is re-solved for the others (at most n times).
+    """
+    n = q_arm.shape[0]
+    lam = damping + cost
+    z0 = np.empty(n)
+    for i in range(n):
+        z0[i] = posture_weight * (rest[i] - q_arm[i]) if posture_weight > 0.0 else 0.0
+    free = np.ones(n)
+    fixed = np.zeros(n)
+    Am = np.empty((6, n))
+    H = np.empty((6, 6))
+    L = np.empty((6, 6))
+    rhs0 = np.empty(6)
+    rhs1 = np.empty(6)
+    y0 = np.empty(6)
+    y1 = np.empty(6)
+    dq = np.empty(n)
+    qn = np.empty(n)
+    z = np.empty(n)
+    max2 = max_step * max_step
+    for _pass in range(n + 1):
+        for c in range(n):
+            z[c] = z0[c] * free[c]
+            for a in range(6):
+                Am[a, c] = A[a, c] * free[c]
+        for a in range(6):
+            for b in range(a, 6):
+                acc = 0.0
+                for c in range(n):
+                    acc += Am[a, c] * Am[b, c]
+                H[a, b] = acc
+                H[b, a] = acc
+        # rhs0: wanted change of e (-e) less what the joints fixed at a bound already do
+        for a in range(6):
+            acc = e[a]
+            acc1 = 0.0
+            for c in range(n):
+                acc += A[a, c] * fixed[c]
+                acc1 += Am[a, c] * z[c]
+            rhs0[a] = -acc
+            rhs1[a] = acc1
+        # lambda > 0 makes H positive definite; more damping if rounding says otherwise
+        added = 0.0
+        mu = lam
+        ok = False
+        for _retry in range(20):
+            for a in range(6):
+                H[a, a] += mu - added
+            added = mu
+            if _cholesky(H, L):
+                ok = True
+                break
+            mu *= 10.0
+        if not ok:
+            return  # no step (only non-finite input gets here)
+        _cho_solve(L, rhs0, y0)
+        _cho_solve(L, rhs1, y1)
+        step2 = 0.0
+        for c in range(n):
+            acc = z[c] + fixed[c]
+            for a in range(6):
+                acc += Am[a, c] * (y0[a] - y1[a])
+            dq[c] = acc
+            step2 += acc * acc
+        scale = math.sqrt(max2 / step2) if step2 > max2 else 1.0
+        hit = False
+        for c in range(n):
+            qn[c] = q_arm[c] + dq[c] * scale
+            if qn[c] > hi[c] or qn[c] < lo[c]:
+                hit = True
+        if not hit:
+            break
+        for c in range(n):
+            if qn[c] > hi[c]:
+                free[c] = 0.0
+                fixed[c] = hi[c] - q_arm[c]
+            elif qn[c] < lo[c]:
+                free[c] = 0.0
+                fixed[c] = lo[c] - q_arm[c]
+    # exact limits (the active set keeps qn inside up to rounding; the cap may not)
+    for c in range(n):
+        q_arm[c] = min(max(qn[c], lo[c]), hi[c])
+
+
+@_jit
+def ik_descend(  # type: ignore[no-untyped-def]
+    q,
+    q_idx,
+    lo,
+    hi,
+    rest,
+    p_t,
+    R_t,
+    chain,
+    topo,
+    tips,
+    w_rot,
+    posture_weight,
+    damping,
+    max_step,
+    tol_m,
+    tol_rad,
+    settled_rad2,
+    max_iterations,
+    rot,
+    pos,
+):
+    """Iterate the arm's damped, limit-aware steps from ``q`` (the whole model's q).
+
+    The arm's joints (``q_idx``, the Jacobian columns of ``topo`` in that order) are updated in
+    place. Stops after ``max_iterations`` steps or when converged (position error at most
+    ``tol_m`` and, unless ``w_rot`` is 0, rotation error at most ``tol_rad``); a solve that
+    starts converged still takes one step while the posture pull would move the arm by more
+    than ``settled_rad2`` (squared 2-norm). ``rot``/``pos`` are left with the joints' world
+    poses at the final ``q``. Returns (converged, weighted cost, pos err, rot err, steps).
+    """
+    n = q_idx.shape[0]
+    q_arm = np.empty(n)
+    for i in range(n):
+        q_arm[i] = q[q_idx[i]]
+    e = np.empty(6)
+    A = np.empty((6, n))
+    steps = 0
+    cost, pos_err, rot_err = pose_error(q, p_t, R_t, chain, topo, tips, w_rot, e, A, rot, pos)
+    conv = False
+    while True:
+        conv = pos_err <= tol_m and (w_rot == 0.0 or rot_err <= tol_rad)
+        if steps >= max_iterations:
+            break
+        if conv:
+            # converged: one more step only if the posture pull would still move the elbow
+            if steps > 0 or posture_weight == 0.0:
+                break
+            d2 = 0.0
+            for i in range(n):
+                d = rest[i] - q_arm[i]
+                d2 += d * d
+            if d2 * posture_weight * posture_weight < settled_rad2:
+                break
+        _ik_step(q_arm, lo, hi, rest, A, e, cost, posture_weight, damping, max_step)
+        for i in range(n):
+            q[q_idx[i]] = q_arm[i]
+        steps += 1
+        cost, pos_err, rot_err = pose_error(q, p_t, R_t, chain, topo, tips, w_rot, e, A, rot, pos)
+    return conv, cost, pos_err, rot_err, steps
