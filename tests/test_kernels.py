@@ -7,8 +7,9 @@ import pinocchio as pin
 import pytest
 
 from mirrorlimb import kernels as kernel
-from mirrorlimb.config import RetargetConfig
+from mirrorlimb.config import IkConfig, RetargetConfig
 from mirrorlimb.errors import RobotError
+from mirrorlimb.ik import ArmIK
 from mirrorlimb.retarget import DexRetargeter
 from mirrorlimb.robots import Robot
 
@@ -171,3 +172,62 @@ def test_solve_without_iterations_only_measures(g1: Robot) -> None:
     np.testing.assert_array_equal(q, q0)
     np.testing.assert_allclose(err, pos.reshape(9), atol=1e-15)
     assert cost == pytest.approx(0.25 + 0.5 * float(pos.reshape(9) @ pos.reshape(9)))
+
+
+def rotations_to_test(rng: np.random.Generator) -> list[np.ndarray]:
+    """Random rotations, and angles near 0 and near pi where log3 needs care."""
+    out = [pin.exp3(rng.normal(size=3)) for _ in range(50)]
+    for angle in (0.0, 1e-9, 1e-5, 1e-3, np.pi - 1e-2, np.pi - 1e-5, np.pi - 1e-9, np.pi):
+        for _ in range(5):
+            axis = rng.normal(size=3)
+            out.append(pin.exp3(angle * axis / np.linalg.norm(axis)))
+    return out
+
+
+def test_log3_and_jlog3_equal_pinocchio() -> None:
+    rng = np.random.default_rng(6)
+    for R in rotations_to_test(rng):
+        r = np.zeros(3)
+        th = kernel._log3(R, r)
+        r_ref = pin.log3(R)
+        assert th == pytest.approx(np.linalg.norm(r_ref), abs=1e-9)
+        if th < np.pi - 1e-6:
+            np.testing.assert_allclose(r, r_ref, rtol=0, atol=1e-9)
+        else:  # at pi, r and -r are the same rotation
+            assert min(np.abs(r - r_ref).max(), np.abs(r + r_ref).max()) < 1e-6
+        # whatever the branch, exp(r) gives R back
+        np.testing.assert_allclose(pin.exp3(r), R, rtol=0, atol=1e-9)
+        J = np.zeros((3, 3))
+        kernel._jlog3(th, r, J)
+        if th < np.pi - 1e-3:  # Jlog3 is singular at pi
+            np.testing.assert_allclose(J, pin.Jlog3(R), rtol=0, atol=1e-8)
+
+
+def test_ik_step_keeps_limits_and_reduces_the_error(g1: Robot) -> None:
+    """The compiled descent on the real arm: within limits, error down, q only on the arm."""
+    ik = ArmIK(g1.pin_model, g1.arms, IkConfig())
+    arm = ik._arms["left"]
+    rng = np.random.default_rng(7)
+    model = g1.pin_model
+    for _ in range(10):
+        q = np.clip(pin.neutral(model), model.lowerPositionLimit, model.upperPositionLimit)
+        q_goal = q.copy()
+        q_goal[arm.q_idx] = rng.uniform(arm.lo, arm.hi)
+        data = model.createData()
+        pin.framesForwardKinematics(model, data, q_goal)
+        T = data.oMf[arm.frame_id]
+        arm.p_t[:] = T.translation
+        arm.R_t[:] = T.rotation
+        q[arm.q_idx] = np.clip(
+            q_goal[arm.q_idx] + rng.normal(scale=0.2, size=arm.n), arm.lo, arm.hi
+        )
+        before = q.copy()
+        e0 = np.zeros(6)
+        cost0 = kernel.pose_error(
+            q, arm.p_t, arm.R_t, arm.chain, arm.topo, arm.tips, 0.3, e0, arm.A, ik._rot, ik._pos
+        )[0]
+        _, cost, _, _, steps = ik._descend(arm, q, 20)
+        others = np.setdiff1d(np.arange(model.nq), arm.q_idx)
+        np.testing.assert_array_equal(q[others], before[others])
+        assert np.all(q[arm.q_idx] >= arm.lo) and np.all(q[arm.q_idx] <= arm.hi)
+        assert cost < cost0 and steps >= 1

@@ -49,6 +49,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from mirrorlimb import kernels
 from mirrorlimb.config import GateConfig
 from mirrorlimb.smoothing import PoseSmoother, Quat
 
@@ -137,8 +138,6 @@ NUM_HAND_THETA = NUM_FLEXION_ANGLES + 3
 _CHAIN_A: NDArray[np.intp] = np.array([c[j] for c in FINGER_CHAINS for j in range(len(c) - 2)])
 _CHAIN_B: NDArray[np.intp] = np.array([c[j + 1] for c in FINGER_CHAINS for j in range(len(c) - 2)])
 _CHAIN_C: NDArray[np.intp] = np.array([c[j + 2] for c in FINGER_CHAINS for j in range(len(c) - 2)])
-#: A, B, C of every angle in one index: one gather instead of three.
-_CHAIN_ABC: NDArray[np.intp] = np.concatenate([_CHAIN_A, _CHAIN_B, _CHAIN_C])
 
 
 def hand_theta(joint_positions_m: F64, wrist_quat_xyzw: F64, out: F64 | None = None) -> F64:
@@ -149,36 +148,24 @@ def hand_theta(joint_positions_m: F64, wrist_quat_xyzw: F64, out: F64 | None = N
     thumb first; the last 3 are the wrist's rotation vector (``wrist_quat_xyzw``, any frame).
     A degenerate bone (zero length) gives NaN, which the gate rejects.
     """
+    p = np.ascontiguousarray(joint_positions_m, dtype=np.float64)
+    quat = np.ascontiguousarray(wrist_quat_xyzw, dtype=np.float64)
+    if p.shape != (26, 3) or quat.shape != (4,):
+        raise ValueError(
+            f"need (26, 3) joint positions and a (4,) quaternion, got {p.shape}, {quat.shape}"
+        )
     if out is None:
         out = np.empty(NUM_HAND_THETA)
-    n = NUM_FLEXION_ANGLES
-    abc = np.asarray(joint_positions_m, dtype=np.float64).take(_CHAIN_ABC, axis=0)
-    abc = abc.reshape(3, n, 3)
-    bones = abc[1:] - abc[:2]  # (2, n, 3): the bone into each joint and the one out of it
-    b1, b2 = bones[0], bones[1]
-    cross = _cross_rows(b1, b2)
-    ang = np.arctan2(
-        np.sqrt(np.einsum("ij,ij->i", cross, cross)), np.einsum("ij,ij->i", b1, b2), out=out[:n]
+    elif out.shape != (NUM_HAND_THETA,) or out.dtype != np.float64:
+        raise ValueError(f"out must be float64 ({NUM_HAND_THETA},), got {out.dtype} {out.shape}")
+    kernels.hand_angles(
+        p,
+        quat,
+        _CHAIN_A,
+        _CHAIN_B,
+        _CHAIN_C,
+        out,
     )
-    sq = np.einsum("kij,kij->ki", bones, bones)
-    if not sq.all():
-        ang[(sq == 0.0).any(axis=0)] = NAN
-    out[n:] = _rotvec(np.asarray(wrist_quat_xyzw, dtype=np.float64))
-    return out
-
-
-def _cross_rows(a: F64, b: F64) -> F64:
-    """Row-wise cross product of (n, 3) arrays: the same products and differences as
-    ``np.cross`` (bit-identical), without its generic-axis overhead."""
-    out = np.empty(a.shape)
-    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
-    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
-    np.multiply(a1, b2, out=out[:, 0])
-    out[:, 0] -= a2 * b1
-    np.multiply(a2, b0, out=out[:, 1])
-    out[:, 1] -= a0 * b2
-    np.multiply(a0, b1, out=out[:, 2])
-    out[:, 2] -= a1 * b0
     return out
 
 
@@ -743,6 +730,7 @@ class HandGate(_JointGate):
         self._theta_in = np.zeros(n_theta)
         self._hold = HandPreResult(False, None)
         self._solve = HandPreResult(True, None)
+        hand_theta(np.zeros((26, 3)), np.array([0.0, 0.0, 0.0, 1.0]))  # compile now, not in a tick
 
     def reset(self, theta: F64, phi: F64) -> None:
         """Engage: the robot hand is at ``phi`` (n_phi,) rad; the next sample re-anchors."""

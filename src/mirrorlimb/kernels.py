@@ -708,3 +708,96 @@ def ik_descend(  # type: ignore[no-untyped-def]
         steps += 1
         cost, pos_err, rot_err = pose_error(q, p_t, R_t, chain, topo, tips, w_rot, e, A, rot, pos)
     return conv, cost, pos_err, rot_err, steps
+
+
+# --- per-frame hand maths --------------------------------------------------------------------
+
+
+@_jit
+def hand_angles(p, quat, a_idx, b_idx, c_idx, out):  # type: ignore[no-untyped-def]
+    """Flexion angles and the wrist's rotation vector into ``out`` (for ``gate.hand_theta``).
+
+    ``out[k]`` is the angle between the bones ``p[b] - p[a]`` and ``p[c] - p[b]`` of joint
+    triple ``k`` (0 = straight; NaN if a bone has zero length), then the rotation vector of
+    ``quat`` (xyzw, any norm; NaN if degenerate), w made non-negative.
+    """
+    n = a_idx.shape[0]
+    for k in range(n):
+        a, b, c = a_idx[k], b_idx[k], c_idx[k]
+        u0, u1, u2 = p[b, 0] - p[a, 0], p[b, 1] - p[a, 1], p[b, 2] - p[a, 2]
+        v0, v1, v2 = p[c, 0] - p[b, 0], p[c, 1] - p[b, 1], p[c, 2] - p[b, 2]
+        if u0 * u0 + u1 * u1 + u2 * u2 == 0.0 or v0 * v0 + v1 * v1 + v2 * v2 == 0.0:
+            out[k] = np.nan
+            continue
+        x0 = u1 * v2 - u2 * v1
+        x1 = u2 * v0 - u0 * v2
+        x2 = u0 * v1 - u1 * v0
+        out[k] = math.atan2(math.sqrt(x0 * x0 + x1 * x1 + x2 * x2), u0 * v0 + u1 * v1 + u2 * v2)
+    x, y, z, w = quat[0], quat[1], quat[2], quat[3]
+    nq = math.sqrt(x * x + y * y + z * z + w * w)
+    if not (nq > 0.0 and math.isfinite(nq)):
+        out[n] = out[n + 1] = out[n + 2] = np.nan
+        return
+    if w < 0.0:
+        nq = -nq
+    x, y, z, w = x / nq, y / nq, z / nq, w / nq
+    s = math.sqrt(x * x + y * y + z * z)
+    f = 2.0 if s < 1e-12 else 2.0 * math.atan2(s, w) / s
+    out[n], out[n + 1], out[n + 2] = x * f, y * f, z * f
+
+
+@_jit
+def retarget_targets(p, quat, scale, R_model_human, p_model_wrist, pinch_threshold, targets):  # type: ignore[no-untyped-def]
+    """The robot tip targets of a human hand, and the pinch blend (``DexRetargeter.step``).
+
+    ``p`` (26, 3) OpenXR joint positions, ``quat`` (4,) the wrist orientation xyzw (any norm),
+    both in the robot frame. ``targets`` (3, 3) gets the thumb, index and middle tips relative
+    to the wrist, in the wrist's frame, scaled by ``scale`` and mapped by ``R_model_human`` and
+    ``p_model_wrist`` into the hand model's frame. Returns the pinch blend 0..1 (0 at or above
+    ``pinch_threshold`` of thumb-index distance, 1 at or below half of it, smoothstep between),
+    or -1 when the wrist orientation or a tip is not finite or the quaternion is ~0.
+    """
+    x, y, z, w = quat[0], quat[1], quat[2], quat[3]
+    qn = x * x + y * y + z * z + w * w
+    if not (math.isfinite(qn) and qn > 1e-6):
+        return -1.0
+    d = np.empty((3, 3))
+    for k in range(3):
+        tip = 5 + 5 * k  # thumb, index, middle tips
+        for i in range(3):
+            v = p[tip, i] - p[1, i]
+            if not math.isfinite(v):
+                return -1.0
+            d[k, i] = v
+    dx, dy, dz = d[0, 0] - d[1, 0], d[0, 1] - d[1, 1], d[0, 2] - d[1, 2]
+    dist = math.sqrt(dx * dx + dy * dy + dz * dz)
+    beta = 0.0
+    if pinch_threshold > 0.0:
+        t = min(max((pinch_threshold - dist) / (0.5 * pinch_threshold), 0.0), 1.0)
+        beta = t * t * (3.0 - 2.0 * t)
+    # the wrist's rotation matrix times |quat|^2; A = scale / |quat|^2 R_model_human Rw'
+    Rw = np.empty((3, 3))
+    Rw[0, 0] = w * w + x * x - y * y - z * z
+    Rw[0, 1] = 2 * (x * y - z * w)
+    Rw[0, 2] = 2 * (x * z + y * w)
+    Rw[1, 0] = 2 * (x * y + z * w)
+    Rw[1, 1] = w * w - x * x + y * y - z * z
+    Rw[1, 2] = 2 * (y * z - x * w)
+    Rw[2, 0] = 2 * (x * z - y * w)
+    Rw[2, 1] = 2 * (y * z + x * w)
+    Rw[2, 2] = w * w - x * x - y * y + z * z
+    f = scale / qn
+    A = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            A[i, j] = f * (
+                R_model_human[i, 0] * Rw[j, 0]
+                + R_model_human[i, 1] * Rw[j, 1]
+                + R_model_human[i, 2] * Rw[j, 2]
+            )
+    for k in range(3):
+        for i in range(3):
+            targets[k, i] = (
+                A[i, 0] * d[k, 0] + A[i, 1] * d[k, 1] + A[i, 2] * d[k, 2] + p_model_wrist[i]
+            )
+    return beta

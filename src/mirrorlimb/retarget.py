@@ -43,6 +43,7 @@ from mirrorlimb.rotations import F64, matrix_from_xyzw, xyzw_from_matrix
 log = logging.getLogger(__name__)
 
 _kernel_solve = kernel.solve
+_retarget_targets = kernel.retarget_targets
 _update_frame = pin.updateFramePlacement
 _frame_jacobian = pin.getFrameJacobian
 _LWA = pin.LOCAL_WORLD_ALIGNED
@@ -61,7 +62,6 @@ MIDDLE_TIP = 15
 N_JOINTS = 26
 
 FINGERS = ("thumb", "index", "middle")
-_HUMAN_TIPS = np.array([THUMB_TIP, INDEX_TIP, MIDDLE_TIP])
 _HUMAN_CHAINS = (THUMB_CHAIN, INDEX_CHAIN, MIDDLE_CHAIN)
 
 # Wrist-to-tip bone path lengths of an average adult hand (thumb, index, middle), metres. Used
@@ -91,27 +91,9 @@ class RetargetResult(NamedTuple):
     pinch: float
 
 
-def _matrix_xyzw(x: float, y: float, z: float, w: float) -> F64:
-    """Rotation matrix of the quaternion (x, y, z, w) times its squared norm (scalar fast path)."""
-    return np.array(
-        [
-            [w * w + x * x - y * y - z * z, 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), w * w - x * x + y * y - z * z, 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), w * w - x * x - y * y + z * z],
-        ]
-    )
-
-
-def _smoothstep(x: float) -> float:
-    x = min(max(x, 0.0), 1.0)
-    return x * x * (3.0 - 2.0 * x)
-
-
-def _pinch_blend(distance_m: float, threshold_m: float) -> float:
-    """0 at or above ``threshold_m``, 1 at or below half of it, smooth in between."""
-    if threshold_m <= 0.0:
-        return 0.0
-    return _smoothstep((threshold_m - distance_m) / (0.5 * threshold_m))
+def _as_c(a: F64) -> F64:
+    """``a`` as a C-contiguous float64 array (no copy when it is one): the kernels' layout."""
+    return np.ascontiguousarray(a, dtype=np.float64)
 
 
 def _hand_joint_ids(model: pin.Model, hand: HandSpec) -> list[int]:
@@ -282,11 +264,11 @@ class DexRetargeter:
         self._have_prev = False
         self._targets = np.zeros((3, 3))  # model frame
         self._err_out = np.zeros(9)  # the solution's tips - targets (thumb, index, middle)
-        self._tips_h = np.zeros((3, 3))  # human tips - wrist, robot frame
         self._chain, self._topo, self._tip_table = kernel.chain_from_model(self._m, self._tip_fids)
         self._max_iterations = int(cfg.max_iterations)
         self._damping = float(cfg.damping)
         self._step_tol = float(cfg.step_tol_rad)
+        self._pinch_threshold = float(cfg.pinch_threshold_m)
         # Cost weights: tips (identity), thumb-index and thumb-middle vectors, pinch prior.
         E = [np.zeros((3, 9)) for _ in FINGERS]
         for k in range(3):
@@ -305,6 +287,15 @@ class DexRetargeter:
         self._closure_q = self.open_q_rad.copy()
         # Compile (or load) the kernel for exactly these argument types now, not in a tick.
         q0 = self._q.copy()
+        _retarget_targets(
+            np.zeros((N_JOINTS, 3)),
+            np.array([0.0, 0.0, 0.0, 1.0]),
+            self.scale,
+            self._R_model_human,
+            self._p_model_wrist,
+            self._pinch_threshold,
+            self._targets,
+        )
         self._targets[:] = self._tip_table[:, 1:4]
         self._solve()
         self._q[:] = q0
@@ -475,21 +466,21 @@ class DexRetargeter:
                 f"hand joints must be (26, 3) positions and (26, 4) quaternions, got "
                 f"{p.shape} and {joint_orientations_xyzw.shape}"
             )
-        x, y, z, w = joint_orientations_xyzw[WRIST].tolist()
-        qn = x * x + y * y + z * z + w * w
-        if not (math.isfinite(qn) and qn > 1e-6):
-            return self._hold()
-        tips_h = self._tips_h
-        np.subtract(p[_HUMAN_TIPS], p[WRIST], out=tips_h)  # (3, 3), robot frame
-        th = tips_h.tolist()
-        if not all(map(math.isfinite, th[0] + th[1] + th[2])):
-            return self._hold()
         cfg = self.cfg
-        beta = _pinch_blend(math.dist(th[0], th[1]), cfg.pinch_threshold_m)
         # targets (model frame) = p_model_wrist + s R_model_human R_world_hw^T (tip - wrist)
-        A = (self.scale / qn) * self._R_model_human.dot(_matrix_xyzw(x, y, z, w).T)
-        np.matmul(tips_h, A.T, out=self._targets)
-        self._targets += self._p_model_wrist
+        beta = float(
+            _retarget_targets(
+                _as_c(p),
+                _as_c(joint_orientations_xyzw[WRIST]),
+                self.scale,
+                self._R_model_human,
+                self._p_model_wrist,
+                self._pinch_threshold,
+                self._targets,
+            )
+        )
+        if beta < 0.0:  # not finite, or no rotation
+            return self._hold()
 
         q = self._q
         warm = False
