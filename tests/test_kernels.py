@@ -98,15 +98,22 @@ def test_unsupported_joint_and_tip_on_the_world_are_refused() -> None:
         kernel.chain_from_model(model, (f,))
 
 
-@pytest.mark.parametrize("side", SIDES)
-def test_solve_reaches_reachable_tips_within_limits(g1: Robot, side: str) -> None:
+def hand_tables(
+    g1: Robot, side: str
+) -> tuple[pin.Model, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A Dex3 hand's sub-model, its kernel tables and its joint limits."""
     hand = g1.hand(side)
     assert hand is not None
     rt = DexRetargeter(g1.pin_model, hand, RetargetConfig())
-    model = rt._m
-    chain, topo, tips = kernel.chain_from_model(model, rt._tip_fids)
-    lo = np.array(model.lowerPositionLimit)
-    hi = np.array(model.upperPositionLimit)
+    chain, topo, tips = kernel.chain_from_model(rt._m, rt._tip_fids)
+    lo = np.array(rt._m.lowerPositionLimit)
+    hi = np.array(rt._m.upperPositionLimit)
+    return rt._m, chain, topo, tips, lo, hi
+
+
+@pytest.mark.parametrize("side", SIDES)
+def test_solve_reaches_reachable_tips_within_limits(g1: Robot, side: str) -> None:
+    model, chain, topo, tips, lo, hi = hand_tables(g1, side)
     rng = np.random.default_rng(5)
     err = np.zeros(9)
     W, b = np.eye(9), np.zeros(9)
@@ -132,13 +139,7 @@ def test_solve_reaches_reachable_tips_within_limits(g1: Robot, side: str) -> Non
 
 
 def test_solve_stays_in_limits_when_targets_are_beyond_them(g1: Robot) -> None:
-    hand = g1.hand("left")
-    assert hand is not None
-    rt = DexRetargeter(g1.pin_model, hand, RetargetConfig())
-    model = rt._m
-    chain, topo, tips = kernel.chain_from_model(model, rt._tip_fids)
-    lo = np.array(model.lowerPositionLimit)
-    hi = np.array(model.upperPositionLimit)
+    _, chain, topo, tips, lo, hi = hand_tables(g1, "left")
     # the tips of a pose 0.5 rad past every upper limit: the answer is at the limits
     targets, _ = kernel.kinematics(hi + 0.5, chain, topo, tips)
     q = 0.5 * (lo + hi)
@@ -153,13 +154,7 @@ def test_solve_stays_in_limits_when_targets_are_beyond_them(g1: Robot) -> None:
 
 
 def test_solve_without_iterations_only_measures(g1: Robot) -> None:
-    hand = g1.hand("right")
-    assert hand is not None
-    rt = DexRetargeter(g1.pin_model, hand, RetargetConfig())
-    model = rt._m
-    chain, topo, tips = kernel.chain_from_model(model, rt._tip_fids)
-    lo = np.array(model.lowerPositionLimit)
-    hi = np.array(model.upperPositionLimit)
+    _, chain, topo, tips, lo, hi = hand_tables(g1, "right")
     q = 0.5 * (lo + hi)
     q0 = q.copy()
     targets = np.zeros((3, 3))
