@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -226,3 +229,24 @@ def test_ik_step_keeps_limits_and_reduces_the_error(g1: Robot) -> None:
         np.testing.assert_array_equal(q[others], before[others])
         assert np.all(q[arm.q_idx] >= arm.lo) and np.all(q[arm.q_idx] <= arm.hi)
         assert cost < cost0 and steps >= 1
+
+
+def test_kernels_work_without_a_writable_cache() -> None:
+    """No cache location at all (numba would refuse cache=True): compiled per process instead."""
+    code = (
+        "import logging, numpy as np\n"
+        "logging.basicConfig(level=logging.INFO)\n"
+        "from numba.core import caching\n"
+        "caching.CacheImpl._locator_classes = []\n"
+        "from mirrorlimb import kernels\n"
+        "r = np.zeros(3)\n"
+        "th = kernels._log3(np.eye(3), r)\n"
+        "assert th == 0.0 and not r.any()\n"
+        "print('ok')\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=300, check=False
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "ok"
+    assert "numba cache unavailable" in out.stderr
