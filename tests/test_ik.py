@@ -224,6 +224,19 @@ def test_error_jacobian_matches_finite_differences(robot: Robot, ik: ArmIK, arm:
         np.testing.assert_allclose(e[:3], got.pos_m - target.pos_m, atol=1e-12)
 
 
+def test_error_and_jacobian_refuses_wrong_shapes(robot: Robot, ik: ArmIK) -> None:
+    home = robot.fk(robot.q_home, "left")
+    target = ArmTarget(home.pos_m, home.quat_xyzw)
+    with pytest.raises(RobotError, match="need q"):
+        ik.error_and_jacobian(robot.q_home[:-1], "left", target)
+    with pytest.raises(RobotError, match="need q"):
+        ik.error_and_jacobian(robot.q_home, "left", ArmTarget(home.pos_m[:2], home.quat_xyzw))
+    with pytest.raises(RobotError, match="unknown arm"):
+        ik.error_and_jacobian(robot.q_home, "middle", target)
+    e, _ = ik.error_and_jacobian(robot.q_home, "left", target)
+    assert float(np.abs(e).max()) < 1e-9
+
+
 # ------------------------------------------------------------------------------ bad targets
 
 

@@ -284,12 +284,21 @@ class ArmIK:
         """Unweighted error ``e`` (6,) = [p - p_t (m); log3(R R_t^T) (rad)] and de/dq (6, n).
 
         Columns follow the arm's joint order. This is what each iteration linearises (before
-        row weighting); exposed for tests and tools.
+        row weighting); exposed for tests and tools. Raises ``RobotError`` for an unknown arm
+        or wrong shapes (the compiled kernel does not check bounds).
         """
-        a = self._arms[arm]
+        a = self._arms.get(arm)
+        if a is None:
+            raise RobotError(f"unknown arm {arm!r}; this solver has {self.arm_names}")
         p_t = np.array(target.pos_m, dtype=np.float64)
-        R_t = matrix_from_xyzw(np.asarray(target.quat_xyzw, dtype=np.float64))
+        quat = np.asarray(target.quat_xyzw, dtype=np.float64)
         q = np.array(q_rad, dtype=np.float64)
+        if q.shape != (self.model.nq,) or p_t.shape != (3,) or quat.shape != (4,):
+            raise RobotError(
+                f"need q ({self.model.nq},), pos (3,) and quat (4,); got {q.shape}, "
+                f"{p_t.shape}, {quat.shape}"
+            )
+        R_t = matrix_from_xyzw(quat)
         kernels.pose_error(
             q, p_t, R_t, a.chain, a.topo, a.tips, 1.0, a.e, a.A, self._rot, self._pos
         )
