@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import subprocess
 import sys
 from pathlib import Path
@@ -29,3 +30,17 @@ def test_demo_records_an_episode_with_cameras_and_exits_0(tmp_path: Path) -> Non
     for _, _, msg in read_episode(files[0], {"/camera/head"}):
         assert msg["format"] == "jpeg" and image_bytes(msg)[:2] == b"\xff\xd8"
         break
+
+
+def test_demo_operator_failure_is_a_clear_error() -> None:
+    """The operator process cannot reach a daemon: the demo says so instead of hanging."""
+    import socket
+
+    from mirrorlimb.commands.demo import _run_operator
+    from mirrorlimb.errors import MirrorlimbError
+
+    with socket.socket() as s:  # a loopback port with nothing listening on it
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    with pytest.raises(MirrorlimbError, match="demo operator failed"):
+        asyncio.run(_run_operator(port, port, "token", None, hands=False))

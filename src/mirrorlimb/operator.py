@@ -7,7 +7,10 @@
   from a hand script.
 - :func:`demo_controller_script` / :func:`demo_hand_script`: a scripted reach, grasp, lift and
   place, with the controller and with hand tracking; :func:`run_demo_operator` runs both
-  phases against a daemon (what ``mirrorlimb demo`` and the end-to-end tests use).
+  phases against a daemon (what ``mirrorlimb demo`` and the end-to-end tests use), and
+  :func:`demo_operator_process` runs it in a process of its own, engaging through the HTTP API,
+  as ``mirrorlimb demo`` does (a headset is another machine: an operator in the daemon's process
+  would compete with the control thread for the interpreter lock).
 
 Times here are wall-clock (``time.monotonic``): this is a client of the real daemon.
 """
@@ -180,10 +183,7 @@ class ControllerOperator:
         self.sio: socketio.AsyncClient | None = None
 
     async def connect(self) -> None:
-        if self.cafile is not None:
-            ctx = ssl.create_default_context(cafile=str(self.cafile))
-        else:
-            ctx = ssl.create_default_context()
+        ctx = _ssl_context(self.cafile)
         self._session = aiohttp.ClientSession(connector=aiohttp.TCPConnector(ssl=ctx))
         self.sio = socketio.AsyncClient(http_session=self._session, reconnection=False)
         self.sio.on("role", self._on_role)
@@ -276,3 +276,63 @@ async def _maybe_await(x: Any) -> Any:
     if asyncio.iscoroutine(x) or isinstance(x, asyncio.Future):
         return await x
     return x
+
+
+def _ssl_context(cafile: str | Path | None) -> ssl.SSLContext:
+    if cafile is not None:
+        return ssl.create_default_context(cafile=str(cafile))
+    return ssl.create_default_context()
+
+
+def api_engage(
+    host: str, port: int, token: str, *, cafile: str | Path | None
+) -> Callable[[str, bool], Any]:
+    """An ``engage(side, on)`` that asks the daemon over HTTPS (``POST /api/engage``).
+
+    Raises ``RuntimeError`` when the daemon answers with anything but 200.
+    """
+
+    async def engage(side: str, on: bool) -> None:
+        url = f"https://{host}:{port}/api/engage"
+        conn = aiohttp.TCPConnector(ssl=_ssl_context(cafile))
+        async with (
+            aiohttp.ClientSession(connector=conn) as session,
+            session.post(
+                url,
+                json={"arm": side, "engaged": on},
+                headers={"Authorization": f"Bearer {token}"},
+            ) as resp,
+        ):
+            if resp.status != 200:
+                raise RuntimeError(f"POST /api/engage: {resp.status} {await resp.text()}")
+
+    return engage
+
+
+def demo_operator_process(
+    host: str,
+    port: int,
+    udp_port: int,
+    token: str,
+    cafile: str | None,
+    hands: bool,
+    conn: Any,
+) -> None:
+    """Entry point of the demo's operator process: the demo over the network, engagement by the
+    HTTP API; sends the :class:`OperatorReport` (or the error as text) through ``conn``."""
+    try:
+        report = asyncio.run(
+            run_demo_operator(
+                host,
+                port,
+                udp_port,
+                token,
+                cafile=cafile,
+                engage=api_engage(host, port, token, cafile=cafile),
+                hands=hands,
+            )
+        )
+    except BaseException as exc:  # reported to the parent, which raises it there
+        conn.send(f"{type(exc).__name__}: {exc}")
+        raise
+    conn.send(report)

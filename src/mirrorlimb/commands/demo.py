@@ -1,9 +1,10 @@
 """``mirrorlimb demo``: the whole pipeline with a synthetic operator, no headset needed.
 
 Starts the real daemon on loopback (HTTPS + Socket.IO, UDP, control loop, recorder), records
-one episode from its first tick, and runs the synthetic operator against it over the real
-protocols: a reach, grasp, lift and place with the controller (Socket.IO over TLS), then the
-same with hand tracking (authenticated UDP hand packets). Prints a summary and exits 0.
+one episode from its first tick, and runs the synthetic operator, in a process of its own,
+against it over the real protocols: a reach, grasp, lift and place with the controller
+(Socket.IO over TLS), then the same with hand tracking (authenticated UDP hand packets, engaged
+through the HTTP API). Prints a summary and exits 0.
 """
 
 from __future__ import annotations
@@ -13,10 +14,13 @@ import asyncio
 import io
 import json
 import logging
+import multiprocessing
 from typing import Any
 
 from mirrorlimb import config
 from mirrorlimb.cli import overrides_from_args
+from mirrorlimb.errors import MirrorlimbError
+from mirrorlimb.operator import OperatorReport
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -28,7 +32,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 async def run_demo(cfg: config.Config, *, hands: bool = True) -> dict[str, Any]:
     """Run the demo; returns the summary (what ``mirrorlimb demo`` prints)."""
     from mirrorlimb.daemon import Daemon
-    from mirrorlimb.operator import run_demo_operator
     from mirrorlimb.record import summarize
 
     banner = io.StringIO()
@@ -36,14 +39,8 @@ async def run_demo(cfg: config.Config, *, hands: bool = True) -> dict[str, Any]:
     await daemon.start()
     try:
         assert daemon.web is not None and daemon.udp is not None and daemon.cert is not None
-        report = await run_demo_operator(
-            "127.0.0.1",
-            daemon.web.port,
-            daemon.udp.port,
-            daemon.token,
-            cafile=daemon.cert.path,
-            engage=daemon._api_engage,
-            hands=hands,
+        report = await _run_operator(
+            daemon.web.port, daemon.udp.port, daemon.token, str(daemon.cert.path), hands
         )
         status = daemon.status()
     finally:
@@ -71,6 +68,38 @@ async def run_demo(cfg: config.Config, *, hands: bool = True) -> dict[str, Any]:
             "latency_ms": info.get("latency_ms", {}),
         }
     return summary
+
+
+async def _run_operator(
+    port: int, udp_port: int, token: str, cafile: str | None, hands: bool
+) -> OperatorReport:
+    """The synthetic operator in a process of its own, like a headset on another machine: in the
+    daemon's process its Python would compete with the control thread for the interpreter lock
+    and show up in the demo's tick and latency figures. It engages through ``POST /api/engage``.
+    """
+    from mirrorlimb.operator import TASK_DURATION_S, demo_operator_process
+
+    ctx = multiprocessing.get_context("spawn")  # no fork of a process with running threads
+    recv, send = ctx.Pipe(duplex=False)
+    proc = ctx.Process(
+        target=demo_operator_process,
+        args=("127.0.0.1", port, udp_port, token, cafile, hands, send),
+        name="mirrorlimb-demo-operator",
+        daemon=True,
+    )
+    proc.start()
+    send.close()
+    # both phases, the interpreter's start-up and a wide margin
+    await asyncio.to_thread(proc.join, 60.0 + 4 * TASK_DURATION_S)
+    if proc.is_alive():
+        proc.terminate()
+        await asyncio.to_thread(proc.join, 5.0)
+        raise MirrorlimbError("the demo operator did not finish in time")
+    msg = recv.recv() if recv.poll() else None
+    recv.close()
+    if isinstance(msg, OperatorReport):
+        return msg
+    raise MirrorlimbError(f"the demo operator failed (exit code {proc.exitcode}): {msg}")
 
 
 def _print_summary(s: dict[str, Any]) -> None:
