@@ -101,15 +101,17 @@ def _ramp(t: float, t0: float, t1: float) -> float:
 
 
 # Waypoints of the demo task for one wrist, robot-frame displacements from the engage point (m)
-# with the hand closure at each: (time s, delta, closure).
+# with the hand closure at each: (time s, delta, closure). The whole path is inside the G1
+# arms' reach at the home wrist orientation (tests/test_operator.py: the IK converges on every
+# tick of it, either arm); the arm is short: 5 cm below home it reaches only 2 cm forward.
 _TASK: tuple[tuple[float, tuple[float, float, float], float], ...] = (
     (0.0, (0.0, 0.0, 0.0), 0.0),
-    (2.0, (0.04, 0.0, -0.05), 0.0),  # reach
-    (3.0, (0.04, 0.0, -0.05), 1.0),  # grasp
-    (4.5, (0.04, 0.0, 0.02), 1.0),  # lift
-    (6.0, (0.02, 0.05, 0.02), 1.0),  # carry
-    (7.0, (0.02, 0.05, -0.04), 1.0),  # place
-    (8.0, (0.02, 0.05, -0.04), 0.0),  # release
+    (2.0, (0.02, 0.0, -0.03), 0.0),  # reach
+    (3.0, (0.02, 0.0, -0.03), 1.0),  # grasp
+    (4.5, (0.02, 0.0, 0.02), 1.0),  # lift
+    (6.0, (0.01, 0.05, 0.02), 1.0),  # carry
+    (7.0, (0.01, 0.05, -0.03), 1.0),  # place
+    (8.0, (0.01, 0.05, -0.03), 0.0),  # release
     (9.5, (0.0, 0.02, 0.02), 0.0),  # retract
 )
 TASK_DURATION_S = _TASK[-1][0]
