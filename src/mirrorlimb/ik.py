@@ -226,6 +226,7 @@ class ArmIK:
         self._hi_model = np.asarray(model.upperPositionLimit, dtype=np.float64).copy()
         # the joints' world poses as the last descent left them (kernels scratch)
         self._rot = np.zeros((model.njoints - 1, 3, 3))
+        self._stats = np.zeros(4)  # ik_descend's (converged, cost, pos err, rot err)
         self._pos = np.zeros((model.njoints - 1, 3))
         # Compile (or load) the descent for exactly these argument types now, not in a tick.
         for arm in self._arms.values():
@@ -315,7 +316,8 @@ class ArmIK:
         the null space, a joint whose step would cross a bound fixed at it and the step
         re-solved. Returns (converged, weighted cost, pos err, rot err, steps taken).
         """
-        conv, cost, pos_err, rot_err, steps = _ik_descend(
+        stats = self._stats
+        steps = _ik_descend(
             q,
             a.q_idx,
             a.lo,
@@ -336,8 +338,9 @@ class ArmIK:
             max_iter,
             self._rot,
             self._pos,
+            stats,
         )
-        return bool(conv), float(cost), float(pos_err), float(rot_err), int(steps)
+        return bool(stats[0] != 0.0), float(stats[1]), float(stats[2]), float(stats[3]), int(steps)
 
     def _set_target(self, a: _Arm, target: ArmTarget) -> bool:
         """Load the target into a's buffers; False when it is not finite / not a rotation."""

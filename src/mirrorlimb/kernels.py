@@ -669,6 +669,7 @@ def ik_descend(  # type: ignore[no-untyped-def]
     max_iterations,
     rot,
     pos,
+    stats_out,
 ):
     """Iterate the arm's damped, limit-aware steps from ``q`` (the whole model's q).
 
@@ -677,7 +678,9 @@ def ik_descend(  # type: ignore[no-untyped-def]
     ``tol_m`` and, unless ``w_rot`` is 0, rotation error at most ``tol_rad``); a solve that
     starts converged still takes one step while the posture pull would move the arm by more
     than ``settled_rad2`` (squared 2-norm). ``rot``/``pos`` are left with the joints' world
-    poses at the final ``q``. Returns (converged, weighted cost, pos err, rot err, steps).
+    poses at the final ``q``. Writes (converged as 1.0/0.0, weighted cost, pos err, rot err)
+    into ``stats_out`` (4,) and returns the steps taken: a returned tuple would be boxed on
+    every call, and numba 0.68 leaks one (~200 B a call) when it does.
     """
     n = q_idx.shape[0]
     q_arm = np.empty(n)
@@ -707,7 +710,11 @@ def ik_descend(  # type: ignore[no-untyped-def]
             q[q_idx[i]] = q_arm[i]
         steps += 1
         cost, pos_err, rot_err = pose_error(q, p_t, R_t, chain, topo, tips, w_rot, e, A, rot, pos)
-    return conv, cost, pos_err, rot_err, steps
+    stats_out[0] = 1.0 if conv else 0.0
+    stats_out[1] = cost
+    stats_out[2] = pos_err
+    stats_out[3] = rot_err
+    return steps
 
 
 # --- per-frame hand maths --------------------------------------------------------------------
