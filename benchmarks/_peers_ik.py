@@ -16,10 +16,10 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
-from mirrorlimb.ik import ArmTarget
-from mirrorlimb.robot_spec import ArmSpec
+from mirrorlimb.control.ik import ArmTarget
+from mirrorlimb.geometry import matrix_from_xyzw
 from mirrorlimb.robots import load_robot
-from mirrorlimb.rotations import matrix_from_xyzw
+from mirrorlimb.robots.spec import ArmSpec
 
 
 def load_arm_model(robot: str) -> tuple[pin.Model, list[ArmSpec], np.ndarray, str]:

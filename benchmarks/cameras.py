@@ -27,10 +27,10 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from mirrorlimb.cameras import CameraRig, default_renderer
 from mirrorlimb.config import RecordConfig
 from mirrorlimb.robots import load_robot
-from mirrorlimb.sim import Sim
+from mirrorlimb.sim.cameras import CameraRig, default_renderer
+from mirrorlimb.sim.simulation import Sim
 
 TICK_NS = 10_000_000  # 100 Hz
 SUBSTEPS = 5

@@ -27,7 +27,7 @@ import time
 import numpy as np
 
 from mirrorlimb.config import GateConfig
-from mirrorlimb.gate import ArmGate
+from mirrorlimb.control.gate import ArmGate
 
 RATE_HZ = 90.0
 DT_NS = int(1e9 / RATE_HZ)

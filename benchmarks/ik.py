@@ -1,4 +1,5 @@
-"""Arm IK benchmark: mirrorlimb.ik against CasADi/IPOPT (xr_teleoperate's formulation) and Pink.
+"""Arm IK benchmark: mirrorlimb.control.ik against CasADi/IPOPT (xr_teleoperate's formulation)
+and Pink.
 
 Usage: python benchmarks/ik.py --robot g1_dex [--quick]   (prints one JSON object)
 
@@ -33,9 +34,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _peers_ik import CasadiIpoptIK, PinkIK, load_arm_model
 from mirrorlimb.config import IkConfig
-from mirrorlimb.ik import ArmIK, ArmTarget
-from mirrorlimb.robot_spec import ArmSpec
-from mirrorlimb.rotations import xyzw_from_matrix
+from mirrorlimb.control.ik import ArmIK, ArmTarget
+from mirrorlimb.geometry import xyzw_from_matrix
+from mirrorlimb.robots.spec import ArmSpec
 
 CONV_POS_M = 1e-3
 CONV_ROT_RAD = np.deg2rad(1.0)

@@ -25,14 +25,15 @@ import numpy as np
 
 from mirrorlimb.config import SimConfig
 from mirrorlimb.robots import load_robot, robot_names
-from mirrorlimb.sim import Sim
+from mirrorlimb.sim.mjcf import build_mjmodel
+from mirrorlimb.sim.simulation import Sim
 
 
 def _measure_build(name: str, cfg: SimConfig) -> dict[str, Any]:
     t0 = time.perf_counter()
     robot = load_robot(name, cfg)
     t1 = time.perf_counter()
-    model = robot.build_mjmodel()
+    model = build_mjmodel(robot)
     t2 = time.perf_counter()
     return {"pin_s": t1 - t0, "mj_s": t2 - t1, "stats": robot.mesh_stats, "faces": model.nmeshface}
 

@@ -104,7 +104,7 @@ TARGETS = {
 def _controller_script(t_s: float) -> dict[str, Any]:
     """Both controllers: squeeze from 0.3 s, a 3-D loop of 2.5 cm radius every 1.5 s
     (~11 cm/s, above the gate's 1 mm deadband at 90 Hz), the trigger sweeping the closure."""
-    from mirrorlimb.operator import ControllerState, webxr_delta
+    from mirrorlimb.synthetic.operator import ControllerState, webxr_delta
 
     out = {}
     for k, side in enumerate(("left", "right")):
@@ -126,7 +126,7 @@ def _loop_m(a: float) -> np.ndarray:
 def _hand_script() -> Any:
     """Both hands opening and closing (right: open <-> pinch, left: open <-> fist) every 3 s,
     wrists on the loop: the same work in every ``PERIOD_S``."""
-    from mirrorlimb.synthetic_hand import PRESETS, interpolate
+    from mirrorlimb.synthetic.hand import PRESETS, interpolate
 
     closed = {"left": PRESETS["fist"], "right": PRESETS["pinch"]}
     ident = np.array([0.0, 0.0, 0.0, 1.0])
@@ -144,7 +144,7 @@ def _hand_script() -> Any:
 
 async def _client(mode: str, port: int, udp_port: int, cafile: str, duration_s: float) -> None:
     if mode == "handle":
-        from mirrorlimb.operator import ControllerOperator
+        from mirrorlimb.synthetic.operator import ControllerOperator
 
         op = ControllerOperator(f"https://127.0.0.1:{port}", TOKEN, cafile=cafile, rate_hz=90.0)
         await op.connect()
@@ -153,7 +153,7 @@ async def _client(mode: str, port: int, udp_port: int, cafile: str, duration_s: 
         finally:
             await op.close()
     else:
-        from mirrorlimb.synthetic_hand import SyntheticHandSender
+        from mirrorlimb.synthetic.hand import SyntheticHandSender
 
         sender = SyntheticHandSender(
             "127.0.0.1", udp_port, token=TOKEN, rate_hz=60.0, script=_hand_script(),
@@ -180,7 +180,7 @@ class Probe:
     """
 
     def __init__(self, d: Any) -> None:
-        from mirrorlimb.pipeline import STAGES
+        from mirrorlimb.control.pipeline import STAGES
 
         self.d = d
         self.stages = STAGES
@@ -646,9 +646,9 @@ def _reference(robot: Any, n_ticks: int) -> dict[str, Any]:
     code's own on this machine at this moment (a shared VM's speed drifts by tens of percent
     between runs); the live windows add waking from sleep, other threads and the GIL."""
     from mirrorlimb import config
-    from mirrorlimb.pipeline import STAGES, Pipeline
-    from mirrorlimb.synthetic_hand import SyntheticHandSender
-    from mirrorlimb.transport.streams import InputHub
+    from mirrorlimb.control.pipeline import STAGES, Pipeline
+    from mirrorlimb.inputs.hub import InputHub
+    from mirrorlimb.synthetic.hand import SyntheticHandSender
     from mirrorlimb.transport.udp import UdpHandReceiver
 
     cfg = config.replace(config.from_dict({}), teleop__mode_left="hand", teleop__mode_right="hand")

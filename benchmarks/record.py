@@ -30,9 +30,9 @@ from typing import Any
 import numpy as np
 import simplejpeg
 
-from mirrorlimb import mcap_schemas as ms
 from mirrorlimb.config import RecordConfig
-from mirrorlimb.record import Recorder
+from mirrorlimb.episodes import topics as ms
+from mirrorlimb.episodes.writer import Recorder
 
 TICK_NS = 10_000_000  # 100 Hz
 RAW_PERIOD_NS = 1_000_000_000 // 90
@@ -269,7 +269,7 @@ def _throughput(rec: Recorder, n_ticks: int, jpeg: list[bytes], raw: str) -> dic
 
 def _replay() -> dict[str, Any]:
     """Replay speed (x real time, no cameras) of the checked-in daemon episode, with --check."""
-    from mirrorlimb.replay import replay
+    from mirrorlimb.episodes.replay import replay
 
     path = Path(__file__).resolve().parents[1] / "tests" / "data" / "demo_episode.mcap"
     best = None

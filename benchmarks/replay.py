@@ -35,13 +35,15 @@ from typing import Any
 
 import numpy as np
 
-from mirrorlimb import config, frames, schema
+from mirrorlimb import config
 from mirrorlimb.commands.demo import run_demo
-from mirrorlimb.pipeline import STAGES, TickInfo
-from mirrorlimb.replay import read_metadata, replay
+from mirrorlimb.control.pipeline import STAGES, TickInfo
+from mirrorlimb.episodes.reader import read_metadata
+from mirrorlimb.episodes.replay import replay
 from mirrorlimb.robots import load_robot
-from mirrorlimb.sim import Sim
-from mirrorlimb.transport.hand_packet import ALL_VALID, decode_packet, derive_key, encode_mirrorlimb
+from mirrorlimb.sim.simulation import Sim
+from mirrorlimb.wire import frames, schema
+from mirrorlimb.wire.hand_packet import ALL_VALID, decode_packet, derive_key, encode_mirrorlimb
 
 REPEATS = 3
 TARGET_SPEED_X = 20.0

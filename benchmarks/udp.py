@@ -30,12 +30,12 @@ from collections.abc import Callable
 
 import numpy as np
 
-from mirrorlimb import frames
 from mirrorlimb.config import UdpConfig
-from mirrorlimb.synthetic_hand import PRESETS, hand_joints
-from mirrorlimb.transport import hand_packet as hp
-from mirrorlimb.transport.streams import InputHub
+from mirrorlimb.inputs.hub import InputHub
+from mirrorlimb.synthetic.hand import PRESETS, hand_joints
 from mirrorlimb.transport.udp import UdpHandReceiver
+from mirrorlimb.wire import frames
+from mirrorlimb.wire import hand_packet as hp
 
 TOKEN = "bench-token"
 
@@ -43,9 +43,9 @@ SENDER = textwrap.dedent(
     """
     import socket, sys
     import numpy as np
-    from mirrorlimb import frames
-    from mirrorlimb.synthetic_hand import PRESETS, hand_joints
-    from mirrorlimb.transport import hand_packet as hp
+    from mirrorlimb.wire import frames
+    from mirrorlimb.synthetic.hand import PRESETS, hand_joints
+    from mirrorlimb.wire import hand_packet as hp
     port, n, token = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
     key = hp.derive_key(token)
     p, q = hand_joints("right", PRESETS["relaxed"], np.array([0.4, -0.2, 1.0]))

@@ -34,16 +34,11 @@ from typing import Any
 import numpy as np
 
 from mirrorlimb.config import ServerConfig
-from mirrorlimb.schema import WEBXR_JOINT_NAMES
+from mirrorlimb.inputs.hub import InputHub
 from mirrorlimb.transport import tls
-from mirrorlimb.transport.streams import InputHub
-from mirrorlimb.transport.web import (
-    CLIENT_DIR,
-    EVENT_HAND,
-    EVENT_HANDLE,
-    HEADLESS_CHROMIUM_ARGS,
-    WebServer,
-)
+from mirrorlimb.transport.web import CLIENT_DIR, HEADLESS_CHROMIUM_ARGS, WebServer
+from mirrorlimb.wire.schema import WEBXR_JOINT_NAMES
+from mirrorlimb.wire.webxr import EVENT_HAND, EVENT_HANDLE
 
 TOKEN = "bench-token"
 # Moves both emulated controllers on a small circle every animation frame.

@@ -21,8 +21,8 @@ import numpy as np
 import pytest
 
 from mirrorlimb.config import ServerConfig
+from mirrorlimb.inputs.hub import InputHub
 from mirrorlimb.transport import tls
-from mirrorlimb.transport.streams import InputHub
 from mirrorlimb.transport.web import CLIENT_DIR, HEADLESS_CHROMIUM_ARGS, WebServer
 from support import require, require_executable
 
@@ -113,7 +113,7 @@ def set_mode(page: Any, mode: str) -> None:
     page.locator(f"input[name='mode'][value='{mode}']").dispatch_event("click")
 
 
-def fresh_sample(server: ServerThread, kind: str, side: str, after_frames: int = 3) -> Any:
+def fresh_sample(server: ServerThread, kind: str, side: str, after_frames: int = 10) -> Any:
     """A sample of ``hub.<kind>[side]`` produced at least ``after_frames`` frames from now."""
     slot = getattr(server.hub, kind)[side]
     first = wait_until(slot.get)

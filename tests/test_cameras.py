@@ -16,12 +16,14 @@ import numpy as np
 import pytest
 import simplejpeg
 
-from mirrorlimb.cameras import CAMERA_THREAD_NICE, CameraRig, default_renderer
 from mirrorlimb.config import RecordConfig
+from mirrorlimb.episodes.reader import image_bytes, read_episode
+from mirrorlimb.episodes.writer import Recorder
 from mirrorlimb.errors import ConfigError
-from mirrorlimb.record import Recorder, image_bytes, read_episode
 from mirrorlimb.robots import Robot, load_robot
-from mirrorlimb.sim import Sim
+from mirrorlimb.sim.cameras import CAMERA_THREAD_NICE, CameraRig, default_renderer
+from mirrorlimb.sim.mjcf import build_mjmodel
+from mirrorlimb.sim.simulation import Sim
 from support import require
 
 TICK_NS = 10_000_000  # the control loop's 100 Hz
@@ -30,7 +32,7 @@ TICK_NS = 10_000_000  # the control loop's 100 Hz
 @pytest.fixture(scope="module")
 def g1() -> tuple[Robot, mujoco.MjModel]:
     r = load_robot("g1_dex")
-    return r, r.build_mjmodel()
+    return r, build_mjmodel(r)
 
 
 @pytest.fixture(scope="module")

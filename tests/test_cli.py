@@ -1,4 +1,4 @@
-"""The `mirrorlimb` command: help, version, config printing, honest 'not built'."""
+"""The `mirrorlimb` command: help, version, config printing, every subcommand present."""
 
 from __future__ import annotations
 
@@ -52,8 +52,14 @@ def test_config_error_is_reported_not_raised(
     assert "server.port" in capsys.readouterr().err
 
 
-def test_unbuilt_subcommands_say_so(capsys: pytest.CaptureFixture[str]) -> None:
+def test_every_subcommand_is_a_module_with_run() -> None:
     for name in cli.SUBCOMMANDS:
-        if cli._command_module(name) is None:
-            assert cli.main([name] + (["x.mcap"] if name in ("info", "replay") else [])) == 2
-            assert "not built yet" in capsys.readouterr().err
+        module = cli._command_module(name)
+        assert callable(getattr(module, "run", None)), name
+
+
+def test_unknown_subcommand_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as info:
+        cli.main(["no-such-command"])
+    assert info.value.code == 2
+    assert "invalid choice" in capsys.readouterr().err

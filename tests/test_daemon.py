@@ -20,9 +20,9 @@ import pytest
 
 from mirrorlimb import config
 from mirrorlimb.daemon import Daemon
-from mirrorlimb.operator import ControllerOperator, ControllerState, webxr_delta
 from mirrorlimb.robots import Robot
-from mirrorlimb.synthetic_hand import PRESETS, SyntheticHandSender
+from mirrorlimb.synthetic.hand import PRESETS, SyntheticHandSender
+from mirrorlimb.synthetic.operator import ControllerOperator, ControllerState, webxr_delta
 from support import loopback_overrides
 
 TOKEN = "daemon-test-token-0123"
@@ -215,9 +215,9 @@ async def test_viewer_without_display_says_so_and_runs_headless(
 def test_control_loop_survives_a_failing_tick_and_logs_once(
     g1: Robot, caplog: pytest.LogCaptureFixture
 ) -> None:
+    from mirrorlimb.control.pipeline import Pipeline
     from mirrorlimb.daemon import ControlLoop
-    from mirrorlimb.pipeline import Pipeline
-    from mirrorlimb.transport.streams import InputHub
+    from mirrorlimb.inputs.hub import InputHub
 
     p = Pipeline(config.load(), g1, InputHub())
     calls = {"n": 0}

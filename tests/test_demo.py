@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from mirrorlimb.record import EpisodeReader, image_bytes, read_episode
+from mirrorlimb.episodes.reader import EpisodeReader, image_bytes, read_episode
 
 
 @pytest.mark.slow

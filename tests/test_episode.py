@@ -19,10 +19,12 @@ import jsonschema
 import numpy as np
 import pytest
 
-from mirrorlimb import cli, config, mcap_schemas
+from mirrorlimb import cli, config
 from mirrorlimb.daemon import Daemon
-from mirrorlimb.record import EpisodeReader, Recorder, read_episode
-from mirrorlimb.replay import read_metadata, replay
+from mirrorlimb.episodes import topics as mcap_schemas
+from mirrorlimb.episodes.reader import EpisodeReader, read_episode, read_metadata
+from mirrorlimb.episodes.replay import replay
+from mirrorlimb.episodes.writer import Recorder
 from mirrorlimb.robots import Robot
 from support import FakeFullDisk, loopback_overrides
 
@@ -37,8 +39,8 @@ def _cfg(tmp: Path) -> config.Config:
 
 async def _session(d: Daemon) -> None:
     """A short operator session: controllers (both arms) then the right hand over UDP."""
-    from mirrorlimb.operator import ControllerOperator, ControllerState, webxr_delta
-    from mirrorlimb.synthetic_hand import PRESETS, SyntheticHandSender, interpolate
+    from mirrorlimb.synthetic.hand import PRESETS, SyntheticHandSender, interpolate
+    from mirrorlimb.synthetic.operator import ControllerOperator, ControllerState, webxr_delta
 
     assert d.web is not None and d.udp is not None and d.cert is not None
     p0 = {"right": np.array([0.2, 1.0, -0.3]), "left": np.array([-0.2, 1.0, -0.3])}
@@ -144,7 +146,7 @@ def test_replay_check_passes_and_is_deterministic(episode: Path, tmp_path: Path)
 
 def test_replay_check_detects_a_difference(episode: Path, tmp_path: Path) -> None:
     # Rewrite the episode with one recorded command changed: --check must fail and say where.
-    from mirrorlimb.replay import format_diff
+    from mirrorlimb.episodes.replay import format_diff
 
     reader = EpisodeReader(episode)
     msgs = list(reader.messages())
@@ -284,17 +286,51 @@ async def test_unwritable_record_dir_is_a_clear_error_and_teleop_goes_on(
         await d.shutdown()
 
 
-@pytest.mark.parametrize("fraction", [1.0, 0.6, 0.2, 0.0])
-def test_replay_reader_matches_the_mcap_reader(tmp_path: Path, fraction: float) -> None:
-    """Replay's own record scanner yields what mcap's reader yields, whole or torn."""
-    from mirrorlimb.replay import _episode_messages
+def _mcap_library_messages(path: Path, topics: set[str]) -> tuple[list[Any], dict[str, str]]:
+    """The reference: mcap's own stream reader, stopping at the first error (a torn tail)."""
+    from mcap.records import Channel, Chunk, Message, Metadata
+    from mcap.stream_reader import StreamReader, breakup_chunk
 
+    out: list[Any] = []
+    meta: dict[str, str] = {}
+    channels: dict[int, str] = {}
+    with open(path, "rb") as f:
+        records = StreamReader(f, emit_chunks=True, record_size_limit=1 << 31).records
+        while True:
+            try:
+                record = next(records)
+                inner = (
+                    breakup_chunk(record, validate_crc=True)
+                    if isinstance(record, Chunk)
+                    else [record]
+                )
+            except Exception:  # StopIteration at the end, or the torn tail
+                break
+            for rec in inner:
+                if isinstance(rec, Channel):
+                    channels[rec.id] = rec.topic
+                elif isinstance(rec, Message) and channels.get(rec.channel_id) in topics:
+                    out.append((channels[rec.channel_id], rec.log_time, bytes(rec.data)))
+                elif isinstance(rec, Metadata) and rec.name == "mirrorlimb":
+                    meta = dict(rec.metadata)
+    return out, meta
+
+
+@pytest.mark.parametrize("fraction", [1.0, 0.6, 0.2, 0.0])
+def test_reader_matches_the_mcap_library(tmp_path: Path, fraction: float) -> None:
+    """The episode reader yields what mcap's reader yields, whole or torn, metadata too."""
     data = sorted(DATA.glob("*.mcap"))[0].read_bytes()
     path = tmp_path / "cut.mcap"
     path.write_bytes(data[: int(len(data) * fraction)])
-    topics = {"/command/joints", "/input/raw"}
-    ours = list(_episode_messages(path, topics))
-    theirs = [(t, n, bytes(d)) for t, n, d in EpisodeReader(path).messages(topics)]
+    topics = {"/command/joints", "/input/raw", "/tf", "/gate"}
+    reader = EpisodeReader(path)
+    ours = [(t, n, bytes(d)) for t, n, d in reader.messages(topics)]
+    theirs, meta = _mcap_library_messages(path, topics)
     assert ours == theirs
+    assert reader.metadata == meta
+    assert reader.complete == (fraction == 1.0)
+    assert reader.truncated == (fraction < 1.0)
+    if fraction < 1.0:
+        assert reader.truncation and "stopped reading at byte" in reader.truncation
     if fraction == 1.0:
-        assert len(ours) > 300
+        assert len(ours) > 300 and meta["robot"]

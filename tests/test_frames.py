@@ -8,14 +8,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from mirrorlimb import frames
-from mirrorlimb.rotations import (
+from mirrorlimb.geometry import (
     matrix_from_xyzw,
     multiply_xyzw,
     normalize_xyzw,
     xyzw_from_matrix,
     xyzw_from_rotvec,
 )
+from mirrorlimb.wire import frames
 
 finite = st.floats(-1.0, 1.0, allow_nan=False, allow_infinity=False)
 quats = (
@@ -166,7 +166,7 @@ def test_matrix_quaternion_round_trip(q: np.ndarray) -> None:
 def test_single_quaternion_fast_paths_match_batched(
     a: np.ndarray, b: np.ndarray, v: np.ndarray
 ) -> None:
-    from mirrorlimb.rotations import rotvec_from_xyzw
+    from mirrorlimb.geometry import rotvec_from_xyzw
 
     np.testing.assert_allclose(multiply_xyzw(a, b), multiply_xyzw(a[None], b[None])[0], atol=1e-12)
     np.testing.assert_allclose(normalize_xyzw(-a), normalize_xyzw((-a)[None])[0], atol=1e-12)

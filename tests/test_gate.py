@@ -1,8 +1,9 @@
 """The four-layer gate: scripted sample sequences, no clock, no sleeps (t_ns passed in).
 
-The arm IK used here is a FAKE (``FakeArmIK``): the real solver lives in ``mirrorlimb.ik`` and
-is built separately; the gate only needs the ``solve(q_warm, targets) -> q`` call, and a fake
-with a closed form lets a test script exactly when the solver jumps branches.
+The arm IK used here is a FAKE (``FakeArmIK``): the real solver lives in
+``mirrorlimb.control.ik`` and is built separately; the gate only needs the
+``solve(q_warm, targets) -> q`` call, and a fake with a closed form lets a test script exactly
+when the solver jumps branches.
 """
 
 from __future__ import annotations
@@ -19,8 +20,7 @@ import pytest
 
 from mirrorlimb import config
 from mirrorlimb.config import GateConfig
-from mirrorlimb.errors import ConfigError
-from mirrorlimb.gate import (
+from mirrorlimb.control.gate import (
     NUM_HAND_THETA,
     ArmGate,
     GateDecision,
@@ -29,7 +29,8 @@ from mirrorlimb.gate import (
     handle_theta,
     paper_e_t,
 )
-from mirrorlimb.rotations import rotvec_from_xyzw, xyzw_from_rotvec
+from mirrorlimb.errors import ConfigError
+from mirrorlimb.geometry import rotvec_from_xyzw, xyzw_from_rotvec
 
 DT_NS = 11_111_111  # 90 Hz input
 RATE_HZ_IN = 1e9 / DT_NS

@@ -13,10 +13,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mirrorlimb import frames
 from mirrorlimb.errors import ConfigError, ProtocolError
-from mirrorlimb.rotations import matrix_from_xyzw, normalize_xyzw
-from mirrorlimb.transport import hand_packet as hp
+from mirrorlimb.geometry import matrix_from_xyzw, normalize_xyzw
+from mirrorlimb.wire import frames
+from mirrorlimb.wire import hand_packet as hp
 
 GOLDEN = Path(__file__).parent / "golden"
 GOLDEN_NAMES = ("mirrorlimb_v1_right", "mirrorlimb_v1_left_partial", "legacy_left")

@@ -14,11 +14,11 @@ import pinocchio as pin
 import pytest
 
 from mirrorlimb.config import IkConfig
+from mirrorlimb.control.ik import ArmIK, ArmTarget
 from mirrorlimb.errors import RobotError
-from mirrorlimb.ik import ArmIK, ArmTarget
-from mirrorlimb.robot_spec import ArmSpec
+from mirrorlimb.geometry import multiply_xyzw, xyzw_from_matrix, xyzw_from_rotvec
 from mirrorlimb.robots import load_robot
-from mirrorlimb.rotations import multiply_xyzw, xyzw_from_matrix, xyzw_from_rotvec
+from mirrorlimb.robots.spec import ArmSpec
 
 
 class Robot:

@@ -9,11 +9,11 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from mirrorlimb import kernels as kernel
 from mirrorlimb.config import IkConfig, RetargetConfig
+from mirrorlimb.control import kernels as kernel
+from mirrorlimb.control.ik import ArmIK
+from mirrorlimb.control.retarget import DexRetargeter
 from mirrorlimb.errors import RobotError
-from mirrorlimb.ik import ArmIK
-from mirrorlimb.retarget import DexRetargeter
 from mirrorlimb.robots import Robot
 
 SIDES = ("left", "right")
@@ -238,7 +238,7 @@ def test_kernels_work_without_a_writable_cache() -> None:
         "logging.basicConfig(level=logging.INFO)\n"
         "from numba.core import caching\n"
         "caching.CacheImpl._locator_classes = []\n"
-        "from mirrorlimb import kernels\n"
+        "from mirrorlimb.control import kernels\n"
         "r = np.zeros(3)\n"
         "th = kernels._log3(np.eye(3), r)\n"
         "assert th == 0.0 and not r.any()\n"

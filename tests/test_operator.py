@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from mirrorlimb.config import IkConfig
-from mirrorlimb.ik import ArmIK, ArmTarget
-from mirrorlimb.operator import TASK_DURATION_S, task_at
+from mirrorlimb.control.ik import ArmIK, ArmTarget
 from mirrorlimb.robots import Robot
+from mirrorlimb.synthetic.operator import TASK_DURATION_S, task_at
 
 
 @pytest.mark.parametrize("side", ["left", "right"])

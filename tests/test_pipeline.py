@@ -8,10 +8,10 @@ import tracemalloc
 import numpy as np
 
 from mirrorlimb import config
-from mirrorlimb.pipeline import Pipeline
+from mirrorlimb.control.pipeline import Pipeline
+from mirrorlimb.inputs.hub import InputHub, Sample
 from mirrorlimb.robots import Robot
-from mirrorlimb.schema import Button, Handle, Pose
-from mirrorlimb.transport.streams import InputHub, Sample
+from mirrorlimb.wire.schema import Button, Handle, Pose
 
 PERIOD_NS = 10_000_000
 

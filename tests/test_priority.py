@@ -113,9 +113,9 @@ def test_background_threads_lower_themselves() -> None:
 @linux_only
 def test_control_loop_reports_and_refuses(monkeypatch: pytest.MonkeyPatch, g1: Any) -> None:
     from mirrorlimb import config
+    from mirrorlimb.control.pipeline import Pipeline
     from mirrorlimb.daemon import ControlLoop
-    from mirrorlimb.pipeline import Pipeline
-    from mirrorlimb.transport.streams import InputHub
+    from mirrorlimb.inputs.hub import InputHub
 
     cfg = config.from_dict({})
     loop = ControlLoop(Pipeline(cfg, g1, InputHub()), thread_priority="auto")

@@ -23,12 +23,14 @@ import pytest
 from mcap.reader import make_reader
 
 from mirrorlimb import cli
-from mirrorlimb import mcap_schemas as ms
 from mirrorlimb.config import RecordConfig
+from mirrorlimb.control.ik import ArmSolution, IkResult
+from mirrorlimb.episodes import topics as ms
+from mirrorlimb.episodes.reader import image_bytes, read_episode
+from mirrorlimb.episodes.summary import summarize
+from mirrorlimb.episodes.writer import Recorder
 from mirrorlimb.errors import RecordingError
-from mirrorlimb.ik import ArmSolution, IkResult
-from mirrorlimb.record import Recorder, image_bytes, read_episode, summarize
-from mirrorlimb.schema import Button, Hand, HandFrame, Handle, HandleFrame, Pose
+from mirrorlimb.wire.schema import Button, Hand, HandFrame, Handle, HandleFrame, Pose
 from support import FakeFullDisk
 
 SRC = Path(__file__).resolve().parents[1] / "src"
@@ -106,7 +108,7 @@ def _gate(arm: str, failed: tuple[str, ...] = (), reason: str = "") -> dict[str,
 def _one_of_each(t_ns: int) -> list[tuple[str, Any, dict[str, Any]]]:
     """(topic, object handed to write, expected JSON read back) for every fixed topic."""
     hf, hd = _handle_frame(7), _hand_frame(8)
-    from mirrorlimb.schema import encode_hand_frame, encode_handle_frame
+    from mirrorlimb.wire.schema import encode_hand_frame, encode_handle_frame
 
     dicts: list[tuple[str, dict[str, Any]]] = [
         ("/gate", _gate("left", ("l3",), "theta_jump")),
@@ -293,7 +295,7 @@ def test_message_forms_nonfinite_and_unserialisable(rec: Recorder) -> None:
 
 
 def test_gate_message_from_a_real_gate_decision() -> None:
-    from mirrorlimb.gate import GateDecision
+    from mirrorlimb.control.gate import GateDecision
 
     names = GateDecision._fields
     values: dict[str, Any] = {n: None for n in names}
@@ -382,7 +384,7 @@ def test_unwritable_directory_reports_a_clear_error_and_producer_keeps_going(
         RecordConfig(dir=str(blocker / "episodes")), robot="g1_dex", config_text="", version="0"
     )
     with (
-        caplog.at_level(logging.ERROR, logger="mirrorlimb.record"),
+        caplog.at_level(logging.ERROR, logger="mirrorlimb.episodes.writer"),
         pytest.raises(RecordingError, match="cannot start an episode"),
     ):
         rec.start()
@@ -402,7 +404,7 @@ def test_disk_full_mid_episode_stops_recording_keeps_good_chunks(
 ) -> None:
     rec = _recorder(tmp_path, lambda p: FakeFullDisk(p, 60_000), chunk_bytes=4096)
     path = rec.start()
-    with caplog.at_level(logging.ERROR, logger="mirrorlimb.record"):
+    with caplog.at_level(logging.ERROR, logger="mirrorlimb.episodes.writer"):
         i = 0
         while rec.stats()["error"] is None:
             rec.write("/metrics", i, {"tick_duration_ms": 1.0, "i": i, "pad": "x" * 100})
@@ -469,7 +471,7 @@ def test_full_queue_drops_and_counts_per_topic(
     disk.gate.clear()
     assert rec.write("/metrics", 0, {"i": 0})
     _wait(disk.stalled.is_set, "the writer thread to block in flush")
-    with caplog.at_level(logging.WARNING, logger="mirrorlimb.record"):
+    with caplog.at_level(logging.WARNING, logger="mirrorlimb.episodes.writer"):
         accepted = [rec.write("/metrics", i, {"i": i}) for i in range(1, 41)]
         accepted += [rec.write_raw("udp", 100, b"x") for _ in range(5)]
     full = [r for r in caplog.records if "queue full" in r.getMessage()]
@@ -492,7 +494,7 @@ CHILD = textwrap.dedent(
     """
     import sys, time
     from mirrorlimb.config import RecordConfig
-    from mirrorlimb.record import Recorder
+    from mirrorlimb.episodes.writer import Recorder
     rec = Recorder(RecordConfig(dir=sys.argv[1], chunk_max_age_s=0.5), robot="g1_dex",
                    config_text="", version="0")
     print(rec.start(), flush=True)
@@ -615,7 +617,7 @@ def test_info_on_a_truncated_file(
 
 
 def test_input_hub_raw_sink_feeds_input_raw(rec: Recorder) -> None:
-    from mirrorlimb.transport.streams import InputHub
+    from mirrorlimb.inputs.hub import InputHub
 
     hub = InputHub()
     hub.raw_sink = rec.raw_sink

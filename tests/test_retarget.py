@@ -8,10 +8,8 @@ import tracemalloc
 import numpy as np
 import pytest
 
-from mirrorlimb import synthetic_hand
 from mirrorlimb.config import RetargetConfig
-from mirrorlimb.errors import RobotError
-from mirrorlimb.retarget import (
+from mirrorlimb.control.retarget import (
     INDEX_TIP,
     THUMB_TIP,
     DexRetargeter,
@@ -19,8 +17,10 @@ from mirrorlimb.retarget import (
     make_retargeter,
     synthesize_human_hand,
 )
+from mirrorlimb.errors import RobotError
+from mirrorlimb.geometry import xyzw_from_rotvec
 from mirrorlimb.robots import Robot, load_robot
-from mirrorlimb.rotations import xyzw_from_rotvec
+from mirrorlimb.synthetic import hand as synthetic_hand
 
 SIDES = ("left", "right")
 NO_PINCH = RetargetConfig(pinch_weight=0.0)

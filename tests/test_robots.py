@@ -10,11 +10,12 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from mirrorlimb import robots
 from mirrorlimb.cli import main
 from mirrorlimb.config import SimConfig
 from mirrorlimb.errors import RobotError
 from mirrorlimb.robots import Robot, load_robot, load_robot_dir, robot_names
+from mirrorlimb.robots import definition as robots
+from mirrorlimb.sim.mjcf import build_mjmodel, build_mjspec
 
 ROBOTS = ("g1_dex", "panda")
 
@@ -24,7 +25,7 @@ def loaded() -> dict[str, tuple[Robot, mujoco.MjModel]]:
     out = {}
     for name in ROBOTS:
         r = load_robot(name)
-        out[name] = (r, r.build_mjmodel())
+        out[name] = (r, build_mjmodel(r))
     return out
 
 
@@ -138,7 +139,7 @@ def test_locking_a_joint_at_a_nonzero_angle_keeps_fk_consistent(tmp_path: Path) 
     (folder / "robot.toml").write_text(text)
     r = load_robot_dir(folder, SimConfig(decimate_meshes=False))
     assert "panda_joint7" not in r.joint_names and len(r.joint_names) == 8
-    pos_err, rot_err = _fk_errors(r, r.build_mjmodel(), 20, seed=2)
+    pos_err, rot_err = _fk_errors(r, build_mjmodel(r), 20, seed=2)
     assert pos_err < 1e-6 and rot_err < 1e-6
     # The locked angle matters: the hand is turned by 0.7 rad about joint 7's axis.
     pd = r.pin_model.createData()
@@ -193,7 +194,7 @@ def test_collision_classes(loaded: dict[str, tuple[Robot, mujoco.MjModel]]) -> N
     assert hand_ct & box_ca and box_ct & hand_ca  # hands touch objects
     assert not (hand_ct & torso_ca) and not (torso_ct & hand_ca)  # default: no arm/torso contact
     r2 = load_robot("g1_dex", SimConfig(arm_self_collision=True))
-    spec = r2.build_mjspec()
+    spec = build_mjspec(r2)
     ca = {g.parent.name: (g.contype, g.conaffinity) for g in spec.geoms if g.contype}
     assert ca["left_elbow_link"][0] & ca["torso_link"][1]
 
@@ -201,25 +202,25 @@ def test_collision_classes(loaded: dict[str, tuple[Robot, mujoco.MjModel]]) -> N
 def test_mesh_cache_second_load_hits(tmp_path: Path) -> None:
     cfg = SimConfig(decimate_meshes=True, decimate_faces=100, mesh_cache_dir=str(tmp_path))
     r1 = load_robot("panda", cfg)
-    m1 = r1.build_mjmodel()
+    m1 = build_mjmodel(r1)
     assert r1.mesh_stats["misses"] > 0 and r1.mesh_stats["hits"] == 0
     files = sorted(p.name for p in tmp_path.iterdir())
     assert files and all(p.endswith("_f100.stl") for p in files)
     r2 = load_robot("panda", cfg)
-    m2 = r2.build_mjmodel()
+    m2 = build_mjmodel(r2)
     assert r2.mesh_stats["misses"] == 0 and r2.mesh_stats["hits"] == r1.mesh_stats["misses"]
     assert sorted(p.name for p in tmp_path.iterdir()) == files
     assert m1.nmesh == m2.nmesh and m1.nmeshface == m2.nmeshface
-    full = load_robot("panda", SimConfig(decimate_meshes=False)).build_mjmodel()
+    full = build_mjmodel(load_robot("panda", SimConfig(decimate_meshes=False)))
     assert m1.nmeshface < full.nmeshface
     # Another face target is another key: simplified again.
     r3 = load_robot("panda", SimConfig(decimate_faces=150, mesh_cache_dir=str(tmp_path)))
-    r3.build_mjmodel()
+    build_mjmodel(r3)
     assert r3.mesh_stats["misses"] > 0
 
 
 def test_decimated_mesh_has_fewer_faces(tmp_path: Path) -> None:
-    from mirrorlimb.meshes import MeshCache, read_stl
+    from mirrorlimb.robots.meshes import MeshCache, read_stl
 
     src = (
         robots.share_dir()
@@ -252,7 +253,7 @@ def test_a_robot_is_just_a_folder_on_the_search_path(
     assert main(["robots"]) == 0
     assert "my_panda:" in capsys.readouterr().out
     r = load_robot("my_panda")
-    pos_err, _ = _fk_errors(r, r.build_mjmodel(), 5, seed=3)
+    pos_err, _ = _fk_errors(r, build_mjmodel(r), 5, seed=3)
     assert pos_err < 1e-6
     pd = r.pin_model.createData()
     pin.framesForwardKinematics(r.pin_model, pd, r.q_home_rad)
@@ -279,4 +280,4 @@ def test_scene_fragment_names_are_kept_and_checked(
         )
     )
     with pytest.raises(RobotError, match="actuators"):
-        load_robot_dir(folder).build_mjmodel()
+        build_mjmodel(load_robot_dir(folder))

@@ -12,8 +12,8 @@ import jsonschema
 import numpy as np
 import pytest
 
-from mirrorlimb import schema
 from mirrorlimb.errors import ProtocolError
+from mirrorlimb.wire import schema
 
 DOCS = Path(__file__).resolve().parents[1] / "src" / "mirrorlimb" / "schemas"
 HANDLE_SCHEMA = json.loads((DOCS / "handle-frame.schema.json").read_text())

@@ -12,22 +12,23 @@ import pytest
 
 from mirrorlimb.config import SimConfig
 from mirrorlimb.errors import RobotError
+from mirrorlimb.geometry import matrix_from_xyzw
 from mirrorlimb.robots import Robot, load_robot
-from mirrorlimb.rotations import matrix_from_xyzw
-from mirrorlimb.sim import Sim
+from mirrorlimb.sim.mjcf import build_mjmodel
+from mirrorlimb.sim.simulation import Sim
 from support import require
 
 
 @pytest.fixture(scope="module")
 def g1() -> tuple[Robot, mujoco.MjModel]:
     r = load_robot("g1_dex")
-    return r, r.build_mjmodel()
+    return r, build_mjmodel(r)
 
 
 @pytest.fixture(scope="module")
 def panda() -> tuple[Robot, mujoco.MjModel]:
     r = load_robot("panda")
-    return r, r.build_mjmodel()
+    return r, build_mjmodel(r)
 
 
 @pytest.fixture(params=["g1_dex", "panda"])

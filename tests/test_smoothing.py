@@ -8,13 +8,13 @@ from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
 
 from mirrorlimb.config import GateConfig
-from mirrorlimb.rotations import angle_between_xyzw, multiply_xyzw, xyzw_from_rotvec
-from mirrorlimb.smoothing import (
+from mirrorlimb.control.smoothing import (
     INITIAL_VELOCITY_SIGMA_M_S,
     MAX_DT_S,
     ConstantVelocityKalman,
     PoseSmoother,
 )
+from mirrorlimb.geometry import angle_between_xyzw, multiply_xyzw, xyzw_from_rotvec
 
 DT_NS = 11_111_111
 

@@ -8,15 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from mirrorlimb.transport.streams import (
-    NS_PER_S,
-    InputHub,
-    LatestSlot,
-    RateLimitedLog,
-    Sample,
-    StreamStats,
-    write_json_atomic,
-)
+from mirrorlimb.files import write_json_atomic
+from mirrorlimb.inputs.hub import NS_PER_S, InputHub, LatestSlot, Sample, StreamStats
+from mirrorlimb.logs import RateLimitedLog
 
 
 def test_latest_slot_keeps_newest_and_versions() -> None:
@@ -80,7 +74,7 @@ def test_hub_raw_sink_never_raises() -> None:
 
 
 def test_hub_snapshot_is_consistent_and_counts_ingest() -> None:
-    from mirrorlimb.transport.streams import SlotSnapshot
+    from mirrorlimb.inputs.hub import SlotSnapshot
 
     hub = InputHub()
     snap = SlotSnapshot()

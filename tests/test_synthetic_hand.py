@@ -8,11 +8,10 @@ import itertools
 import numpy as np
 import pytest
 
-from mirrorlimb import frames
 from mirrorlimb.config import UdpConfig
-from mirrorlimb.rotations import matrix_from_xyzw, xyzw_from_rotvec
-from mirrorlimb.schema import PALM, WRIST
-from mirrorlimb.synthetic_hand import (
+from mirrorlimb.geometry import matrix_from_xyzw, xyzw_from_rotvec
+from mirrorlimb.inputs.hub import InputHub
+from mirrorlimb.synthetic.hand import (
     FINGER_FIRST_JOINT,
     FINGERS,
     PRESETS,
@@ -24,8 +23,9 @@ from mirrorlimb.synthetic_hand import (
     hand_joints,
     interpolate,
 )
-from mirrorlimb.transport.streams import InputHub
 from mirrorlimb.transport.udp import UdpHandReceiver
+from mirrorlimb.wire import frames
+from mirrorlimb.wire.schema import PALM, WRIST
 
 SIDES = ("left", "right")
 

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from mirrorlimb import config
-from mirrorlimb.rotations import angle_between_xyzw, xyzw_from_rotvec
-from mirrorlimb.schema import Button, Hand, Handle, Pose
-from mirrorlimb.teleop import ArmTeleop, Event, Source
+from mirrorlimb.control.teleop import ArmTeleop, Event, Source
+from mirrorlimb.geometry import angle_between_xyzw, xyzw_from_rotvec
+from mirrorlimb.wire.schema import Button, Hand, Handle, Pose
 
 ID = np.array([0.0, 0.0, 0.0, 1.0])
 WRIST_P = np.array([0.3, -0.2, 1.0])

@@ -31,3 +31,12 @@ def test_ruff_format() -> None:
 def test_mypy_strict() -> None:
     out = _run("mypy")
     assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_import_contracts() -> None:
+    """The layout's import rules (pyproject.toml [tool.importlinter]): layers, only sim imports
+    mujoco, the core imports no network adapter, foundation modules import no stage."""
+    lint = Path(sys.executable).with_name("lint-imports")
+    out = subprocess.run([str(lint)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "broken" not in out.stdout.lower().replace("0 broken", "")

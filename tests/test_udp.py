@@ -12,15 +12,15 @@ from typing import Any
 import numpy as np
 import pytest
 
-from mirrorlimb import frames
 from mirrorlimb.config import UdpConfig
 from mirrorlimb.errors import ConfigError
-from mirrorlimb.rotations import xyzw_from_rotvec
-from mirrorlimb.schema import WRIST, Hand
-from mirrorlimb.synthetic_hand import PRESETS, hand_joints
-from mirrorlimb.transport import hand_packet as hp
-from mirrorlimb.transport.streams import InputHub
+from mirrorlimb.geometry import xyzw_from_rotvec
+from mirrorlimb.inputs.hub import InputHub
+from mirrorlimb.synthetic.hand import PRESETS, hand_joints
 from mirrorlimb.transport.udp import UdpHandReceiver
+from mirrorlimb.wire import frames
+from mirrorlimb.wire import hand_packet as hp
+from mirrorlimb.wire.schema import WRIST, Hand
 
 TOKEN = "udp-test-token"
 KEY = hp.derive_key(TOKEN)
@@ -312,7 +312,7 @@ async def test_stream_600_packets_per_hand_fast_forward(rig: Rig) -> None:
 
 @pytest.mark.slow
 async def test_stream_real_time_10_s(rig: Rig) -> None:
-    from mirrorlimb.synthetic_hand import SyntheticHandSender
+    from mirrorlimb.synthetic.hand import SyntheticHandSender
 
     sender = SyntheticHandSender("127.0.0.1", rig.receiver.port, token=TOKEN)
     await sender.start()

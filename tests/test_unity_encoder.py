@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from mirrorlimb.config import UdpConfig
-from mirrorlimb.transport import hand_packet as hp
-from mirrorlimb.transport.streams import InputHub
+from mirrorlimb.inputs.hub import InputHub
 from mirrorlimb.transport.udp import UdpHandReceiver
+from mirrorlimb.wire import hand_packet as hp
 from support import require_executable
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -17,10 +17,11 @@ import pytest
 import socketio
 
 from mirrorlimb.config import ServerConfig
-from mirrorlimb.schema import OPENXR_JOINT_NAMES, WEBXR_JOINT_NAMES
+from mirrorlimb.inputs.hub import InputHub
+from mirrorlimb.inputs.webxr import ingest_payload
 from mirrorlimb.transport import tls
-from mirrorlimb.transport.streams import InputHub
-from mirrorlimb.transport.web import WebServer, ingest_payload
+from mirrorlimb.transport.web import WebServer
+from mirrorlimb.wire.schema import OPENXR_JOINT_NAMES, WEBXR_JOINT_NAMES
 
 TOKEN = "test-token-0123456789"
 IDENTITY = [0.0, 0.0, 0.0, 1.0]

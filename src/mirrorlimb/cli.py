@@ -27,8 +27,6 @@ SUBCOMMANDS: dict[str, str] = {
     "config": "print the effective configuration as TOML",
 }
 
-EXIT_NOT_BUILT = 2
-
 
 def _add_config(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", metavar="FILE", help="TOML configuration file")
@@ -82,52 +80,20 @@ def build_parser() -> argparse.ArgumentParser:
         if name == "cert":
             p.add_argument("--cert", metavar="PEM", help="inspect this certificate instead")
         module = _command_module(name)
-        add = getattr(module, "add_arguments", None) if module is not None else None
+        add = getattr(module, "add_arguments", None)
         if add is not None:
             add(p)
     return parser
 
 
 def _command_module(name: str) -> Any:
-    try:
-        return importlib.import_module(f"mirrorlimb.commands.{name}")
-    except ModuleNotFoundError as exc:
-        if exc.name == f"mirrorlimb.commands.{name}":
-            return None
-        raise
-
-
-def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
-    """Dotted config overrides for the shared CLI flags that were given."""
-    mapping = {
-        "robot": "robot",
-        "host": "server.host",
-        "port": "server.port",
-        "udp_port": "udp.port",
-        "token": "server.token",
-        "record_dir": "record.dir",
-        "udp_legacy": "udp.legacy",
-        "cert": "server.cert_file",
-        "key": "server.key_file",
-    }
-    out: dict[str, Any] = {}
-    for attr, dotted in mapping.items():
-        value = getattr(args, attr, None)
-        if value is not None:
-            out[dotted] = value
-    return out
+    return importlib.import_module(f"mirrorlimb.commands.{name}")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     module = _command_module(args.command)
-    if module is None:
-        print(
-            f"mirrorlimb {args.command}: not built yet in this version ({__version__}).",
-            file=sys.stderr,
-        )
-        return EXIT_NOT_BUILT
     try:
         return int(module.run(args))
     except MirrorlimbError as exc:

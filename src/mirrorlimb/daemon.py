@@ -5,11 +5,12 @@ Threads and what runs where:
 
 - the **event loop** (main thread): HTTPS + Socket.IO (``transport.web``), UDP
   (``transport.udp``), the HTTP API callbacks, signal handling. Input is decoded, validated and
-  converted here and put into the :class:`~mirrorlimb.transport.streams.InputHub`.
+  converted here and put into the :class:`~mirrorlimb.inputs.hub.InputHub`.
 - the **control thread** (:class:`ControlLoop`): the fixed-rate tick of
-  :class:`~mirrorlimb.pipeline.Pipeline` (teleop, gate, IK, retarget, physics). It runs off the
-  event loop because one tick (IK + retarget + 5 physics steps) takes about 1-3 ms, too long to
-  block input handling at 100 Hz; numpy, Pinocchio and MuJoCo spend most of it without the GIL.
+  :class:`~mirrorlimb.control.pipeline.Pipeline` (teleop, gate, IK, retarget, physics). It
+  runs off the event loop so that input handling never waits behind a tick; the tick holds the
+  GIL for most of its time (the compiled kernels included), which is why the thread is paced
+  against the others (:mod:`mirrorlimb.priority`).
 - the **recorder's writer thread**: MCAP serialisation, compression and disk I/O.
 - the **camera thread** (when cameras are on): offscreen rendering and JPEG encoding.
 
@@ -38,15 +39,17 @@ from typing import Any, TextIO
 import numpy as np
 
 from mirrorlimb import __version__, config, priority
-from mirrorlimb.cameras import CameraRig
 from mirrorlimb.config import Config
+from mirrorlimb.control.pipeline import STAGES, Pipeline, TickInfo
+from mirrorlimb.control.teleop import Event
+from mirrorlimb.episodes.writer import Recorder
 from mirrorlimb.errors import ConfigError, MirrorlimbError
-from mirrorlimb.pipeline import STAGES, Pipeline, TickInfo
-from mirrorlimb.record import Recorder
+from mirrorlimb.inputs.hub import InputHub
+from mirrorlimb.logs import RateLimitedLog
 from mirrorlimb.robots import Robot, load_robot
-from mirrorlimb.teleop import Event
+from mirrorlimb.sim.cameras import CameraRig
+from mirrorlimb.sim.viewer import Viewer
 from mirrorlimb.transport import tls
-from mirrorlimb.transport.streams import InputHub, RateLimitedLog
 from mirrorlimb.transport.udp import UdpHandReceiver
 from mirrorlimb.transport.web import WebServer
 
@@ -266,7 +269,7 @@ class Daemon:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop: asyncio.Event | None = None
         self._robot_state: dict[str, Any] = {}
-        self._viewer_handle: Any = None
+        self._viewer = Viewer()
         self.url = ""
         self.last_episode: Path | None = None
         self.episodes: list[Path] = []
@@ -486,7 +489,7 @@ class Daemon:
         # refresh the published robot state at 10 Hz, on the control thread (no data race)
         if info.index % max(1, round(self.pipeline.rate_hz / 10)) == 0:
             self._robot_state = self._build_robot_state()
-        if self._viewer_handle is not None and info.index % 2 == 0:
+        if self._viewer.is_open and info.index % 2 == 0:
             self._sync_viewer()
 
     def _build_robot_state(self) -> dict[str, Any]:
@@ -537,55 +540,15 @@ class Daemon:
     # -- viewer ---------------------------------------------------------------------------------
 
     def _open_viewer(self) -> None:
-        if not self.viewer:
-            return
-        if not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
-            print(
-                "--viewer: no display here (DISPLAY is not set); running headless",
-                file=self.out,
-                flush=True,
-            )
-            return
-        try:
-            import mujoco.viewer
-
-            self._viewer_handle = mujoco.viewer.launch_passive(
-                self.pipeline.sim.model, self.pipeline.sim.data
-            )
-        except Exception as exc:
-            print(
-                f"--viewer: cannot open MuJoCo's viewer ({exc}); running headless",
-                file=self.out,
-                flush=True,
-            )
-            self._viewer_handle = None
+        if self.viewer:
+            self._viewer.open(self.pipeline.sim, self.out)
 
     def _sync_viewer(self) -> None:
-        v = self._viewer_handle
-        if v is None or not v.is_running():
-            return
-        import mujoco
-
-        with v.lock():
-            scn = v.user_scn
-            scn.ngeom = 0
-            for arm in self.pipeline.arms.values():
-                it = arm.teleop.intent
-                if not it.has_target or scn.ngeom >= scn.maxgeom:
-                    continue
-                mujoco.mjv_initGeom(
-                    scn.geoms[scn.ngeom],
-                    mujoco.mjtGeom.mjGEOM_SPHERE,
-                    np.array([0.02, 0.0, 0.0]),
-                    it.target_pos_m,
-                    np.eye(3).ravel(),
-                    np.array([0.1, 0.9, 0.1, 0.6] if it.engaged else [0.9, 0.6, 0.1, 0.6]),
-                )
-                scn.ngeom += 1
-        v.sync()
+        self._viewer.sync(
+            (arm.teleop.intent.target_pos_m, arm.teleop.intent.engaged)
+            for arm in self.pipeline.arms.values()
+            if arm.teleop.intent.has_target
+        )
 
     def _close_viewer(self) -> None:
-        v, self._viewer_handle = self._viewer_handle, None
-        if v is not None:
-            with contextlib.suppress(Exception):
-                v.close()
+        self._viewer.close()

@@ -21,10 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
-from mirrorlimb import frames
-from mirrorlimb.rotations import xyzw_from_rotvec
-from mirrorlimb.synthetic_hand import PRESETS, hand_joints
-from mirrorlimb.transport import hand_packet
+from mirrorlimb.geometry import xyzw_from_rotvec
+from mirrorlimb.synthetic.hand import PRESETS, hand_joints
+from mirrorlimb.wire import frames, hand_packet
 
 HERE = Path(__file__).resolve().parent
 TOKEN = "golden-token-\u00e9"  # non-ASCII on purpose: the key derivation encodes UTF-8

@@ -11,7 +11,7 @@ import argparse
 import datetime as dt
 
 from mirrorlimb import config
-from mirrorlimb.cli import overrides_from_args
+from mirrorlimb.commands import overrides_from_args
 from mirrorlimb.transport import tls
 
 

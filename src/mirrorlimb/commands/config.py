@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from mirrorlimb import config
-from mirrorlimb.cli import overrides_from_args
+from mirrorlimb.commands import overrides_from_args
 
 
 def run(args: argparse.Namespace) -> int:

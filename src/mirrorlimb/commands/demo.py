@@ -18,9 +18,9 @@ import multiprocessing
 from typing import Any
 
 from mirrorlimb import config
-from mirrorlimb.cli import overrides_from_args
+from mirrorlimb.commands import overrides_from_args
 from mirrorlimb.errors import MirrorlimbError
-from mirrorlimb.operator import OperatorReport
+from mirrorlimb.synthetic.operator import OperatorReport
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -32,7 +32,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 async def run_demo(cfg: config.Config, *, hands: bool = True) -> dict[str, Any]:
     """Run the demo; returns the summary (what ``mirrorlimb demo`` prints)."""
     from mirrorlimb.daemon import Daemon
-    from mirrorlimb.record import summarize
+    from mirrorlimb.episodes.summary import summarize
 
     banner = io.StringIO()
     daemon = Daemon(cfg, record_on_start=True, out=banner)
@@ -77,7 +77,7 @@ async def _run_operator(
     daemon's process its Python would compete with the control thread for the interpreter lock
     and show up in the demo's tick and latency figures. It engages through ``POST /api/engage``.
     """
-    from mirrorlimb.operator import TASK_DURATION_S, demo_operator_process
+    from mirrorlimb.synthetic.operator import TASK_DURATION_S, demo_operator_process
 
     ctx = multiprocessing.get_context("spawn")  # no fork of a process with running threads
     recv, send = ctx.Pipe(duplex=False)

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mirrorlimb import config
-from mirrorlimb.cli import overrides_from_args
+from mirrorlimb.commands import overrides_from_args
 from mirrorlimb.errors import ConfigError
 from mirrorlimb.transport import tls
 from mirrorlimb.transport.web import CLIENT_DIR

@@ -7,7 +7,7 @@ import datetime as dt
 import json
 from typing import Any
 
-from mirrorlimb.record import summarize
+from mirrorlimb.episodes.summary import summarize
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -24,7 +24,7 @@ def _when(ns: str | None) -> str:
 
 
 def format_summary(s: dict[str, Any]) -> str:
-    """The human-readable text of a :func:`mirrorlimb.record.summarize` result."""
+    """The human-readable text of a :func:`mirrorlimb.episodes.writer.summarize` result."""
     meta = s["metadata"]
     state = "complete" if s["complete"] else f"TRUNCATED ({s['truncation'] or 'no footer'})"
     lines = [

@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 
-from mirrorlimb.replay import DEFAULT_TOLERANCE_RAD, format_diff, replay
+from mirrorlimb.episodes.replay import DEFAULT_TOLERANCE_RAD, format_diff, replay
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -7,7 +7,7 @@ import asyncio
 import logging
 
 from mirrorlimb import config
-from mirrorlimb.cli import overrides_from_args
+from mirrorlimb.commands import overrides_from_args
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

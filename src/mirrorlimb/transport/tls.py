@@ -36,7 +36,7 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from mirrorlimb.errors import ConfigError
-from mirrorlimb.transport.streams import write_bytes_atomic
+from mirrorlimb.files import write_bytes_atomic
 
 #: Environment variable that overrides the data directory (tests, portable installs).
 DATA_DIR_ENV = "MIRRORLIMB_DATA_DIR"

@@ -20,7 +20,8 @@ client controls at a time, the others observe) and ``rate_limited`` (per client 
 token bucket at ``max_rate_hz``); a message passing them goes as received to
 :meth:`InputHub.raw` (the recorder: replay re-injects exactly these through
 :func:`ingest_payload`, and decoding is deterministic, so it reproduces every accept and drop);
-then ``too_large`` (``max_message_bytes``) and the decoder's reasons (:mod:`mirrorlimb.schema`).
+then ``too_large`` (``max_message_bytes``) and the decoder's reasons
+(:mod:`mirrorlimb.wire.schema`).
 Each failure is counted in the stream's :class:`StreamStats` under its reason and dropped.
 Accepted frames are converted to the robot frame and put per side into the hub's latest
 slots. Nothing raised by bad input leaves a handler.
@@ -39,7 +40,6 @@ import inspect
 import ipaddress
 import json
 import logging
-import secrets
 import time
 from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass
@@ -50,19 +50,22 @@ import orjson
 import socketio
 from aiohttp import web
 
-from mirrorlimb import frames, schema
 from mirrorlimb.config import ServerConfig
 from mirrorlimb.errors import MirrorlimbError, ProtocolError
+from mirrorlimb.files import write_bytes_atomic
+from mirrorlimb.inputs.hub import NS_PER_S, SIDES, InputHub, LatestSlot, Sample
+from mirrorlimb.inputs.webxr import put_frame
+from mirrorlimb.logs import RateLimitedLog
 from mirrorlimb.priority import TickPacer
 from mirrorlimb.transport import tls
-from mirrorlimb.transport.streams import (
-    NS_PER_S,
-    SIDES,
-    InputHub,
-    LatestSlot,
-    RateLimitedLog,
-    Sample,
-    write_bytes_atomic,
+from mirrorlimb.wire import schema
+from mirrorlimb.wire.webxr import (
+    EVENT_HAND,
+    EVENT_HANDLE,
+    EVENTS,
+    STREAM_HAND,
+    STREAM_HANDLE,
+    decode_payload,
 )
 
 log = logging.getLogger(__name__)
@@ -87,12 +90,6 @@ VENDOR_DIRS: dict[str, str] = {
     "socket.io-client": "socket.io-client/dist",
     "iwer": "iwer/build",
 }
-EVENT_HANDLE = "controller-data"
-EVENT_HAND = "hand-data"
-SOURCE_HANDLE = "socketio:controller-data"
-SOURCE_HAND = "socketio:hand-data"
-STREAM_HANDLE = "webxr_handle"
-STREAM_HAND = "webxr_hand"
 RECORD_ACTIONS = ("start", "stop", "discard")
 #: Token-bucket depth in seconds of ``max_rate_hz``: absorbs frame-time jitter, not floods.
 RATE_BURST_S = 0.25
@@ -581,7 +578,7 @@ class WebServer:
 
     def handle_payload(self, sid: str, event: str, data: Any, now_ns: int) -> bool:
         """Process one Socket.IO message of ``event``; True when it reached the hub."""
-        source, stream = _EVENTS[event]
+        source, stream = EVENTS[event]
         try:
             if self._admit(sid, event, stream, now_ns) is None:
                 return False
@@ -597,72 +594,6 @@ class WebServer:
         put_frame(self.hub, source, robot, now_ns)
         self._last_timestamp_ms[stream] = robot.timestamp
         return True
-
-
-_EVENTS: dict[str, tuple[str, str]] = {
-    EVENT_HANDLE: (SOURCE_HANDLE, STREAM_HANDLE),
-    EVENT_HAND: (SOURCE_HAND, STREAM_HAND),
-}
-
-
-def decode_payload(
-    source: str, payload: str | bytes, max_bytes: int = 65536
-) -> schema.HandleFrame | schema.HandFrame:
-    """Parse, validate and convert one wire payload of ``source`` to the robot frame.
-
-    ``source`` is ``"socketio:controller-data"`` or ``"socketio:hand-data"`` (as recorded by
-    :meth:`InputHub.raw`). Raises :class:`ProtocolError` (with ``.reason``) on bad input.
-    """
-    obj = schema.parse_json(payload, max_bytes)
-    if source == SOURCE_HANDLE:
-        return frames.handle_frame_webxr_to_robot(schema.decode_handle_frame(obj))
-    if source == SOURCE_HAND:
-        return frames.hand_frame_webxr_to_robot(schema.decode_hand_frame(obj))
-    raise ProtocolError("bad_source", f"unknown Socket.IO source {source!r:.40}")
-
-
-def put_frame(
-    hub: InputHub,
-    source: str,
-    robot_frame: schema.HandleFrame | schema.HandFrame,
-    recv_ns: int,
-) -> None:
-    """Put each side of a robot-frame frame into the hub's slots; count it as accepted."""
-    if isinstance(robot_frame, schema.HandleFrame):
-        for h in robot_frame.data:
-            hub.handle[h.handedness].put(
-                Sample(h, robot_frame.seq, recv_ns, source, robot_frame.timestamp)
-            )
-        hub.stats[STREAM_HANDLE].accepted(recv_ns)
-    else:
-        for hand in robot_frame.data:
-            hub.hand[hand.handedness].put(
-                Sample(hand, robot_frame.seq, recv_ns, source, robot_frame.timestamp)
-            )
-        hub.stats[STREAM_HAND].accepted(recv_ns)
-
-
-def ingest_payload(
-    hub: InputHub, source: str, payload: str | bytes, recv_ns: int, max_bytes: int = 65536
-) -> bool:
-    """Decode one recorded wire payload and put it into ``hub`` (replay's entry point).
-
-    No controller or rate checks (payloads failing those were never recorded); a bad payload
-    is counted under its reason and dropped, as it was live. True when it reached the slots.
-    """
-    stream = STREAM_HANDLE if source == SOURCE_HANDLE else STREAM_HAND
-    try:
-        robot = decode_payload(source, payload, max_bytes)
-    except ProtocolError as exc:
-        hub.stats[stream].dropped(exc.reason)
-        return False
-    put_frame(hub, source, robot, recv_ns)
-    return True
-
-
-def make_token(configured: str = "") -> str:
-    """``configured`` when set (``server.token`` / ``--token``), else a fresh random token."""
-    return configured or secrets.token_urlsafe(16)
 
 
 def _dumps(obj: Any) -> str:

@@ -1,0 +1,488 @@
+"""The control tick: teleop -> gate -> IK -> retarget -> safety -> physics, synchronous.
+
+:class:`Pipeline` is what the daemon runs at a fixed rate on its control thread and what replay
+runs on a simulated clock, so both do exactly the same thing. One :meth:`Pipeline.tick` does:
+
+1. one consistent snapshot of the input hub (newest sample per side and kind, and the hub's
+   ingest count, which replay uses to feed the same samples);
+2. per arm: teleop intent (deadman, relative motion, fine-tune, closure, events); a stale
+   sample (older than ``control.stale_timeout_ms``) counts as no sample: hold;
+3. per arm: gate pre-IK layers; one IK call for every arm that needs a solve; gate post-IK
+   layers; the executed solution becomes the arm's desired joints;
+4. per hand: grasp synergy from the trigger (handle mode) or retargeting gated by the hand gate
+   (gesture mode);
+5. the move-home chord; then safety: a per-joint velocity limit from the robot definition, and
+   non-finite values never reach MuJoCo;
+6. physics: ``round(period / physics_dt)`` MuJoCo steps, so simulated time keeps pace with the
+   tick clock;
+7. when a recorder is attached, the tick's topics (deferred builders: serialised on the
+   recorder's thread).
+
+Time comes in as ``t_ns`` (monotonic ns); nothing here reads the clock except to measure how
+long the stages took (reported, never used to decide anything).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from mirrorlimb.config import Config
+from mirrorlimb.control.gate import ArmGate, GateDecision, HandGate, hand_theta
+from mirrorlimb.control.ik import ArmIK, ArmTarget, IkResult
+from mirrorlimb.control.records import (
+    CommandRecord,
+    GateRecord,
+    IkRecord,
+    MetricsRecord,
+    StateRecord,
+    TargetRecord,
+    TransformsRecord,
+)
+from mirrorlimb.control.retarget import DexRetargeter, GripperMapper, make_retargeter
+from mirrorlimb.control.teleop import ArmIntent, ArmTeleop, Event, Source
+from mirrorlimb.geometry import F64
+from mirrorlimb.inputs.hub import InputHub, Sample, SlotSnapshot
+from mirrorlimb.robots import Robot
+from mirrorlimb.sim.simulation import Sim
+from mirrorlimb.wire.schema import HandFrame, HandleFrame
+
+STAGES = ("teleop", "gate", "ik", "retarget", "physics", "record")
+N_ARM_THETA = 4
+N_HAND_THETA = 22
+
+
+class RecorderLike(Protocol):
+    """What the pipeline needs of a recorder (``record.Recorder`` is one)."""
+
+    @property
+    def recording(self) -> bool: ...
+
+    def write(self, topic: str, log_time_ns: int, message: Any) -> bool: ...
+
+
+@dataclass
+class TickInfo:
+    """What the last tick did, for status, metrics and tests (buffers reused between ticks)."""
+
+    t_ns: int = 0
+    index: int = 0
+    ingest_count: int = 0
+    stage_ns: dict[str, int] = field(default_factory=lambda: dict.fromkeys(STAGES, 0))
+    decisions: dict[str, GateDecision | None] = field(default_factory=dict)
+    hand_decisions: dict[str, GateDecision | None] = field(default_factory=dict)
+    ik: IkResult | None = None
+    events: list[Event] = field(default_factory=list)
+    input_to_command_ns: int | None = None
+    input_recv_ns: int | None = None  # receive time of the newest fresh sample this tick used
+    nonfinite_blocked: int = 0
+    engage: dict[str, bool] = field(default_factory=dict)
+
+
+@dataclass
+class _Arm:
+    side: str
+    idx: np.ndarray
+    teleop: ArmTeleop
+    gate: ArmGate
+    seen_handle: int = 0
+    seen_hand: int = 0
+    wrist_pos: F64 = field(default_factory=lambda: np.zeros(3))
+    wrist_quat: F64 = field(default_factory=lambda: np.array([0.0, 0.0, 0.0, 1.0]))
+    fk_q: list[float] = field(default_factory=list)  # arm joints of the last FK
+    new_handle: Sample[Any] | None = None  # fresh samples taken in this tick (for recording)
+    new_hand: Sample[Any] | None = None
+
+
+@dataclass
+class _Hand:
+    side: str
+    idx: np.ndarray
+    mapper: DexRetargeter | GripperMapper
+    gate: HandGate
+    theta: F64 = field(default_factory=lambda: np.zeros(N_HAND_THETA))
+    engaged: bool = False
+    closure: float = 0.0
+
+
+class Pipeline:
+    """The control pipeline of one robot; see the module docstring.
+
+    ``sim`` may be passed (e.g. to share a compiled model); otherwise one is built.
+    ``on_event`` receives operator events (record start/stop/discard) as they happen.
+    """
+
+    def __init__(
+        self,
+        cfg: Config,
+        robot: Robot,
+        hub: InputHub,
+        *,
+        sim: Sim | None = None,
+        on_event: Callable[[Event], None] | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.robot = robot
+        self.hub = hub
+        self.sim = sim if sim is not None else Sim(robot)
+        self.on_event = on_event
+        self.recorder: RecorderLike | None = None
+        self.rate_hz = cfg.control.rate_hz
+        self.period_ns = round(1e9 / self.rate_hz)
+        self.period_s = self.period_ns / 1e9
+        self.n_substeps = max(1, round(self.period_s / robot.physics_dt_s))
+        self.stale_ns = int(cfg.control.stale_timeout_ms * 1e6)
+        self.ik = ArmIK(robot.pin_model, robot.arms, cfg.ik)
+        n = len(robot.joint_names)
+        self.q_cmd = robot.q_home_rad.copy()
+        self.q_des = robot.q_home_rad.copy()
+        self._q_warm = np.empty(n)
+        self._q_meas = np.empty(n)
+        v_max = np.minimum(robot.v_max_rad_s, cfg.control.max_joint_speed_rad_s)
+        self._step_max = v_max * self.period_s
+        self._neg_step_max = -self._step_max
+        self._step_buf = np.empty(n)
+        self._home_step = cfg.teleop.home_speed_rad_s * self.period_s
+        self.arms: dict[str, _Arm] = {}
+        for spec in robot.arms:
+            idx = robot.indices(spec.joint_names)
+            home_pos, _ = self.ik.fk(self.q_cmd, spec.name)
+            self.arms[spec.name] = _Arm(
+                spec.name,
+                idx,
+                ArmTeleop(cfg.teleop, spec.name, home_pos, self.rate_hz),
+                ArmGate(cfg.gate, N_ARM_THETA, len(idx), self.stale_ns),
+            )
+        self.hands: dict[str, _Hand] = {}
+        for hspec in robot.hands:
+            hidx = robot.indices(hspec.joint_names)
+            self.hands[hspec.name] = _Hand(
+                hspec.name,
+                hidx,
+                make_retargeter(robot.pin_model, hspec, cfg.retarget),
+                HandGate(cfg.gate, N_HAND_THETA, len(hidx), self.stale_ns),
+            )
+        self._snap = SlotSnapshot()
+        self._engage_requests: deque[tuple[str, bool]] = deque()
+        self._targets: dict[str, ArmTarget | None] = {}
+        self.info = TickInfo()
+        self.ticks = 0
+        self.sim.reset(self.q_cmd)
+
+    # -- state -------------------------------------------------------------------------------
+
+    def request_engage(self, arm: str, engaged: bool) -> None:
+        """Engage/disengage an arm from outside (page button, HTTP API); thread-safe.
+
+        Applied at the start of the next tick and recorded with it (``/command/joints``
+        ``engage``), so replay applies it at the same tick.
+        """
+        if arm not in self.arms:
+            raise ValueError(f"arm {arm!r}: this robot's arms are {sorted(self.arms)}")
+        self._engage_requests.append((arm, bool(engaged)))
+
+    def engaged(self) -> dict[str, bool]:
+        return {side: a.teleop.intent.engaged for side, a in self.arms.items()}
+
+    def hand_closure(self, side: str) -> float:
+        """Measured closure 0..1 of a hand: where its joints are between open and closed."""
+        h = self.hands.get(side)
+        if h is None:
+            return 0.0
+        q = self.sim.q_rad(self._q_meas)[h.idx]
+        mapper = h.mapper
+        if isinstance(mapper, DexRetargeter):
+            lo, hi = mapper.open_q_rad, mapper.closed_q_rad
+        else:
+            lo, hi = mapper.closure(0.0), mapper.closure(1.0)
+        span = hi - lo
+        mask = np.abs(span) > 1e-9
+        if not np.any(mask):
+            return 0.0
+        frac = np.clip((q[mask] - lo[mask]) / span[mask], 0.0, 1.0)
+        return float(np.mean(frac))
+
+    def initial_state(self) -> dict[str, Any]:
+        """What replay needs to start where this pipeline is now (recorded at episode start)."""
+        return {
+            "q_cmd": self.q_cmd.tolist(),
+            "q_des": self.q_des.tolist(),
+            **self.sim.state(),
+            "ingest_count": self.hub.ingest_count,
+        }
+
+    def restore(self, state: dict[str, Any]) -> None:
+        """Start from a state :meth:`initial_state` gave (replay of a mid-session episode)."""
+        self.q_cmd[:] = state["q_cmd"]
+        self.q_des[:] = state["q_des"]
+        self.sim.restore(state)
+
+    # -- the tick ----------------------------------------------------------------------------
+
+    def tick(self, t_ns: int, started_ns: int | None = None) -> TickInfo:
+        """Run one control tick at time ``t_ns``; returns the (reused) :class:`TickInfo`.
+
+        ``started_ns`` (same clock) is when the tick really began, if later than scheduled;
+        it only feeds the input-to-command latency metric, never a decision.
+        """
+        info = self.info
+        info.t_ns = t_ns
+        info.index = self.ticks
+        info.events.clear()
+        info.ik = None
+        info.input_to_command_ns = None
+        info.input_recv_ns = None
+        info.engage.clear()
+        while self._engage_requests:
+            arm_name, on = self._engage_requests.popleft()
+            self.arms[arm_name].teleop.request_engage(on)
+            info.engage[arm_name] = on
+        stage = info.stage_ns
+        t0 = time.perf_counter_ns()
+        snap = self._snap
+        self.hub.snapshot_slots(snap)
+        info.ingest_count = snap.ingest_count
+        newest_recv: int | None = None
+
+        # 1. teleop
+        for side, arm in self.arms.items():
+            arm.new_handle = arm.new_hand = None
+            handle, handle_fresh = self._take(snap.handle.get(side), arm, "handle", t_ns)
+            hand, hand_fresh = self._take(snap.hand.get(side), arm, "hand", t_ns)
+            if not arm.teleop.intent.engaged:  # the wrist pose is only read to engage
+                self._wrist_fk(arm)
+            intent = arm.teleop.step(
+                t_ns, handle, hand, handle_fresh, hand_fresh, arm.wrist_pos, arm.wrist_quat
+            )
+            if intent.events:
+                info.events.extend(intent.events)
+            if intent.fresh:
+                recv = self._recv_ns(snap, side, intent.source)
+                if recv is not None and (newest_recv is None or recv > newest_recv):
+                    newest_recv = recv
+        t1 = time.perf_counter_ns()
+        stage["teleop"] = t1 - t0
+
+        # 2. gate, pre-IK
+        targets = self._targets
+        targets.clear()
+        q_warm = self._q_warm
+        q_warm[:] = self.q_cmd
+        for side, arm in self.arms.items():
+            intent = arm.teleop.intent
+            info.decisions[side] = None
+            if intent.engaged_changed and intent.engaged:
+                arm.gate.reset(
+                    intent.target_pos_m, intent.target_quat_xyzw, intent.theta, self.q_des[arm.idx]
+                )
+            if not intent.engaged:
+                continue
+            if intent.fresh and intent.has_target:
+                pre = arm.gate.pre(t_ns, intent.target_pos_m, intent.target_quat_xyzw, intent.theta)
+                if pre.solve:
+                    targets[side] = ArmTarget(pre.target_pos_m, pre.target_quat_xyzw)
+                    q_warm[arm.idx] = pre.q_warm
+                else:
+                    info.decisions[side] = pre.decision
+            else:
+                info.decisions[side] = arm.gate.tick_without_input(t_ns)
+        t2 = time.perf_counter_ns()
+
+        # 3. IK for every arm that asked, then gate post-IK
+        if targets:
+            result = self.ik.solve(q_warm, targets)
+            info.ik = result
+            t3 = time.perf_counter_ns()
+            for side in targets:
+                arm = self.arms[side]
+                decision = arm.gate.post(t_ns, result.q_rad[arm.idx])
+                info.decisions[side] = decision
+                if decision.execute:
+                    self.q_des[arm.idx] = decision.phi
+            t4 = time.perf_counter_ns()
+            stage["ik"] = t3 - t2
+            stage["gate"] = (t2 - t1) + (t4 - t3)
+        else:
+            t4 = time.perf_counter_ns()
+            stage["ik"] = 0
+            stage["gate"] = t4 - t1
+
+        # 4. hands
+        for side, h in self.hands.items():
+            info.hand_decisions[side] = None
+            owner = self.arms.get(side)
+            if owner is not None:
+                self._step_hand(t_ns, h, owner.teleop.intent, info)
+        t5 = time.perf_counter_ns()
+        stage["retarget"] = t5 - t4
+
+        # 5. move home, safety, physics
+        for arm in self.arms.values():
+            if arm.teleop.intent.home and not arm.teleop.intent.engaged:
+                d = self.robot.q_home_rad[arm.idx] - self.q_des[arm.idx]
+                self.q_des[arm.idx] += np.clip(d, -self._home_step, self._home_step)
+        self._apply_command(info)
+        t6 = time.perf_counter_ns()
+        if newest_recv is not None:
+            # receive -> command applied, on the input's clock: when the tick really started
+            # (the control loop passes it; replay runs on the scheduled time) plus its work
+            start = t_ns if started_ns is None else started_ns
+            info.input_to_command_ns = start + (t6 - t0) - newest_recv
+            info.input_recv_ns = newest_recv
+        self.sim.step(self.n_substeps)
+        t7 = time.perf_counter_ns()
+        stage["physics"] = t7 - t6
+        # the command application is part of "gate" safety work; count it with retarget
+        stage["retarget"] += t6 - t5
+
+        # 6. recording
+        rec = self.recorder
+        if rec is not None and rec.recording:
+            self._record(rec, t_ns, info)
+        stage["record"] = time.perf_counter_ns() - t7
+        for ev in info.events:
+            if self.on_event is not None:
+                self.on_event(ev)
+        self.ticks += 1
+        return info
+
+    def _wrist_fk(self, arm: _Arm) -> None:
+        """The commanded wrist pose (FK of ``q_cmd``), where an engage anchors the target;
+        recomputed only when the arm moved."""
+        q_arm = self.q_cmd[arm.idx].tolist()
+        if q_arm != arm.fk_q:  # lists: NaN never equal, as np.array_equal
+            arm.wrist_pos, arm.wrist_quat = self.ik.fk(self.q_cmd, arm.side)
+            arm.fk_q = q_arm
+
+    def _take(
+        self, entry: tuple[int, Sample[Any] | None] | None, arm: _Arm, kind: str, t_ns: int
+    ) -> tuple[Any, bool]:
+        """(frame or None if missing/stale, fresh since last tick)."""
+        if entry is None:
+            return None, False
+        version, sample = entry
+        seen = arm.seen_handle if kind == "handle" else arm.seen_hand
+        fresh = version != seen
+        if kind == "handle":
+            arm.seen_handle = version
+        else:
+            arm.seen_hand = version
+        if sample is None or t_ns - sample.recv_ns > self.stale_ns:
+            return None, False
+        if fresh:  # recorded as /input/handle or /input/hand by this tick
+            if kind == "handle":
+                arm.new_handle = sample
+            else:
+                arm.new_hand = sample
+        return sample.frame, fresh
+
+    @staticmethod
+    def _recv_ns(snap: SlotSnapshot, side: str, source: Source) -> int | None:
+        entry = snap.handle.get(side) if source is Source.HANDLE else snap.hand.get(side)
+        if entry is None or entry[1] is None:
+            return None
+        return entry[1].recv_ns
+
+    def _step_hand(self, t_ns: int, h: _Hand, intent: ArmIntent, info: TickInfo) -> None:
+        mapper = h.mapper
+        if intent.engaged_changed and intent.engaged:
+            h.gate.reset(h.theta, self.q_des[h.idx])
+        if not intent.engaged:
+            return
+        if intent.source is Source.HANDLE:
+            # trigger -> grasp synergy / gripper width; a scalar needs no jump filter beyond
+            # the joint velocity limit
+            self.q_des[h.idx] = mapper.closure(intent.closure)
+            return
+        joints = intent.hand_joints_m
+        quats = intent.hand_quats_xyzw
+        if intent.source is not Source.HAND or joints is None or quats is None:
+            info.hand_decisions[h.side] = h.gate.tick_without_input(t_ns)
+            return
+        if not intent.fresh:
+            info.hand_decisions[h.side] = h.gate.tick_without_input(t_ns)
+            return
+        hand_theta(joints, quats[1], out=h.theta)
+        pre = h.gate.pre(t_ns, h.theta)
+        if not pre.solve:
+            info.hand_decisions[h.side] = pre.decision
+            return
+        if isinstance(mapper, DexRetargeter):
+            q = mapper.step(joints, quats, self.q_des[h.idx]).q_rad
+        else:
+            q = mapper.from_pinch(joints)
+        decision = h.gate.post(t_ns, q)
+        info.hand_decisions[h.side] = decision
+        if decision.execute:
+            self.q_des[h.idx] = decision.phi
+
+    def _apply_command(self, info: TickInfo) -> None:
+        """Velocity-limit ``q_des`` into ``q_cmd``; never let a non-finite value through."""
+        # a finite sum means every value is finite; otherwise look closely
+        if not math.isfinite(float(self.q_des.sum())) and not np.all(np.isfinite(self.q_des)):
+            bad = ~np.isfinite(self.q_des)
+            self.q_des[bad] = self.q_cmd[bad]
+            info.nonfinite_blocked += 1
+        step = self._step_buf
+        np.subtract(self.q_des, self.q_cmd, out=step)
+        np.clip(step, self._neg_step_max, self._step_max, out=step)
+        self.q_cmd += step
+        np.clip(self.q_cmd, self.robot.q_lower_rad, self.robot.q_upper_rad, out=self.q_cmd)
+        self.sim.set_command(self.q_cmd)
+
+    # -- recording ---------------------------------------------------------------------------
+
+    def _record(self, rec: RecorderLike, t_ns: int, info: TickInfo) -> None:
+        """The tick's topics as typed records (copies; serialised on the writer thread)."""
+        for arm in self.arms.values():
+            # the normalised input this tick took in (robot frame, paper schema)
+            sh, sn = arm.new_handle, arm.new_hand
+            if sh is not None:
+                rec.write("/input/handle", t_ns, HandleFrame(sh.timestamp_ms, (sh.frame,), sh.seq))
+            if sn is not None:
+                rec.write("/input/hand", t_ns, HandFrame(sn.timestamp_ms, (sn.frame,), sn.seq))
+        for side, d in info.decisions.items():
+            if d is not None:
+                rec.write("/gate", t_ns, GateRecord(side, d))
+        for side, d in info.hand_decisions.items():
+            if d is not None:
+                rec.write("/gate", t_ns, GateRecord(side + "_hand", d))
+        for side, arm in self.arms.items():
+            it = arm.teleop.intent
+            if it.engaged and it.has_target:
+                rec.write(
+                    "/target/" + side,
+                    t_ns,
+                    TargetRecord(t_ns, it.target_pos_m.copy(), it.target_quat_xyzw.copy()),
+                )
+        if info.ik is not None:
+            rec.write("/ik", t_ns, IkRecord(info.ik))
+        rec.write(
+            "/command/joints",
+            t_ns,
+            CommandRecord(
+                self.q_cmd.copy(),
+                info.index,
+                info.ingest_count,
+                self.robot.joint_names if info.index == 0 else None,
+                dict(info.engage) if info.engage else None,
+            ),
+        )
+        q = self.sim.q_rad(self._q_meas)
+        rec.write("/state/joints", t_ns, StateRecord(q.copy(), self.sim.qd_rad_s()))
+        if info.index % 5 == 0:
+            rows = tuple(("world", f"{side}_wrist", *self.sim.ee_pose(side)) for side in self.arms)
+            rec.write("/tf", t_ns, TransformsRecord(t_ns, rows))
+        rec.write(
+            "/metrics",
+            t_ns,
+            MetricsRecord(
+                sum(info.stage_ns.values()), info.input_to_command_ns, dict(info.stage_ns)
+            ),
+        )

@@ -1,0 +1,1 @@
+"""MCAP episodes: topics and schemas, the writer thread, the reader, replay and summaries."""

@@ -1,0 +1,290 @@
+"""Replay a recorded episode through the same pipeline, on a simulated clock.
+
+An episode's ``/input/raw`` holds every wire payload the daemon took in (Socket.IO frames as
+their JSON text, UDP datagrams as bytes) with its receive time. Replay feeds them through the
+same socket-free decoders (:func:`mirrorlimb.inputs.webxr.ingest_payload`,
+:meth:`mirrorlimb.inputs.udp.HandStream.replay_datagram`) into a
+fresh :class:`~mirrorlimb.inputs.hub.InputHub`, and runs
+:class:`~mirrorlimb.control.pipeline.Pipeline` at the recorded tick times, as fast as it goes.
+
+Exactness: every recorded tick (``/command/joints``) carries the hub's ingest count it saw;
+before replaying that tick, payloads are fed until the replayed hub has taken in the same number
+of samples, so each tick sees exactly the samples it saw live. The pipeline starts from the
+state recorded in the episode's metadata (``initial_state``: commanded and simulated joints),
+and engage requests from the page or the API are applied at the ticks that recorded them.
+An episode that starts with the daemon (``serve --record``, ``demo``) or while both arms are
+disengaged therefore replays identically: same input, same commands (the check's default
+tolerance is 1e-9 rad). One started while an arm is engaged starts with teleop and gate state
+replay cannot know (engage anchors, filters); its first engaged motion may then differ.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import math
+import tempfile
+import time
+import tomllib
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import orjson
+
+from mirrorlimb import __version__, config
+from mirrorlimb.control.pipeline import Pipeline, TickInfo
+from mirrorlimb.episodes.reader import EpisodeReader, read_metadata
+from mirrorlimb.episodes.writer import Recorder
+from mirrorlimb.errors import RecordingError
+from mirrorlimb.inputs.hub import InputHub
+from mirrorlimb.inputs.udp import HandStream
+from mirrorlimb.inputs.webxr import ingest_payload
+from mirrorlimb.robots import load_robot
+from mirrorlimb.wire.webxr import SOURCE_HANDLE, STREAM_HAND, STREAM_HANDLE
+
+DEFAULT_TOLERANCE_RAD = 1e-9
+
+
+@dataclass
+class Mismatch:
+    tick: int
+    t_ns: int
+    joint: str
+    recorded: float
+    replayed: float
+
+
+@dataclass
+class ReplayResult:
+    """What a replay did; ``ok`` is False when ``--check`` found a difference."""
+
+    file: str
+    robot: str
+    ticks: int = 0
+    raw_payloads: int = 0
+    max_abs_diff_rad: float = 0.0
+    mismatched_ticks: int = 0
+    first_mismatches: list[Mismatch] = field(default_factory=list)
+    sim_duration_s: float = 0.0
+    wall_s: float = 0.0
+    out: str | None = None
+    starved_ticks: int = 0
+
+    @property
+    def speed_x(self) -> float:
+        return self.sim_duration_s / self.wall_s if self.wall_s > 0 else math.inf
+
+    @property
+    def ok(self) -> bool:
+        return self.mismatched_ticks == 0 and self.starved_ticks == 0
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "file": self.file,
+            "robot": self.robot,
+            "ticks": self.ticks,
+            "raw_payloads": self.raw_payloads,
+            "duration_s": round(self.sim_duration_s, 3),
+            "wall_s": round(self.wall_s, 3),
+            "speed_x_real_time": round(self.speed_x, 1),
+            "max_abs_diff_rad": self.max_abs_diff_rad,
+            "mismatched_ticks": self.mismatched_ticks,
+            "starved_ticks": self.starved_ticks,
+            "out": self.out,
+        }
+
+
+class _TwoTopics:
+    """Two topics of one episode read in a single pass over the file.
+
+    :meth:`next` returns the next message of one topic (``(log_time_ns, message)``, or None at
+    the end); messages of the other topic read on the way wait in a queue. Parsing the file
+    once instead of once per topic halves the reading cost of a replay.
+    """
+
+    def __init__(self, path: Path, topics: tuple[str, str]) -> None:
+        self._it = EpisodeReader(path).messages(set(topics))
+        self._queues: dict[str, deque[tuple[int, bytes]]] = {t: deque() for t in topics}
+
+    def next(self, topic: str) -> tuple[int, dict[str, Any]] | None:
+        queue = self._queues[topic]
+        while not queue:
+            got = next(self._it, None)
+            if got is None:
+                return None
+            self._queues[got[0]].append((got[1], got[2]))
+        t_ns, data = queue.popleft()
+        return t_ns, orjson.loads(data)
+
+
+def _ingest(hub: InputHub, source: str, payload: bytes | str, recv_ns: int, max_bytes: int) -> None:
+    """``ingest_payload``, and an input the decoders fail on with something other than a
+    ProtocolError is dropped as ``internal``, as the live server does (it was recorded)."""
+    try:
+        ingest_payload(hub, source, payload, recv_ns, max_bytes)
+    except Exception:
+        hub.stats[STREAM_HANDLE if source == SOURCE_HANDLE else STREAM_HAND].dropped("internal")
+
+
+def _raw_payload(msg: dict[str, Any]) -> bytes | str:
+    if msg.get("encoding") == "base64":
+        return base64.b64decode(msg["payload"])
+    return str(msg["payload"])
+
+
+def replay(
+    path: str | Path,
+    *,
+    out: str | Path | None = None,
+    check: bool = False,
+    tolerance_rad: float = DEFAULT_TOLERANCE_RAD,
+    max_reported: int = 10,
+    on_tick: Callable[[TickInfo], None] | None = None,
+) -> ReplayResult:
+    """Re-run ``path``'s input through the pipeline; compare commands when ``check``.
+
+    ``on_tick`` (benchmarks, tests) sees each tick's :class:`~mirrorlimb.control.pipeline.TickInfo`
+    right after the tick (the pipeline reuses it: read, do not keep).
+    """
+    src = Path(path)
+    meta = read_metadata(src)
+    try:
+        cfg = config.from_dict(tomllib.loads(meta["config"]))
+    except (KeyError, tomllib.TOMLDecodeError) as exc:
+        raise RecordingError(f"{src}: the recorded configuration cannot be read: {exc}") from exc
+    robot = load_robot(meta.get("robot", cfg.robot), cfg.sim)
+    result = ReplayResult(file=str(src), robot=robot.name)
+    hub = InputHub()
+    pipeline = Pipeline(cfg, robot, hub)
+    base = 0
+    if "initial_state" in meta:
+        state = json.loads(meta["initial_state"])
+        pipeline.restore(state)
+        base = int(state.get("ingest_count", 0))
+    udp = HandStream(cfg.udp, hub)
+    names = robot.joint_names
+
+    recorder: Recorder | None = None
+    tmpdir: tempfile.TemporaryDirectory[str] | None = None
+    if out is not None:
+        tmpdir = tempfile.TemporaryDirectory(prefix="mirrorlimb-replay-", dir=Path(out).parent)
+        rcfg = config.replace(cfg, record__dir=tmpdir.name)
+        recorder = Recorder(
+            rcfg.record,
+            robot=robot.name,
+            config_text=meta["config"],
+            version=__version__,
+            extra_metadata={"replayed_from": src.name, "joint_names": json.dumps(list(names))},
+        )
+        recorder.start(metadata={"initial_state": pipeline.initial_state()})
+        pipeline.recorder = recorder
+
+    topics = _TwoTopics(src, ("/command/joints", "/input/raw"))
+    max_bytes = cfg.server.max_message_bytes
+    t_first: int | None = None
+    t_last = 0
+    wall0 = time.perf_counter()
+    try:
+        while (tick := topics.next("/command/joints")) is not None:
+            t_ns, cmd = tick
+            target = int(cmd.get("ingest_count", 0)) - base
+            while hub.ingest_count < target:
+                nxt = topics.next("/input/raw")
+                if nxt is None:
+                    break
+                recv_ns, raw = nxt
+                payload = _raw_payload(raw)
+                source = str(raw.get("source", ""))
+                if recorder is not None:
+                    recorder.write_raw(source, recv_ns, payload)
+                if source == "udp":
+                    udp.replay_datagram(
+                        payload if isinstance(payload, bytes) else payload.encode(), recv_ns
+                    )
+                else:
+                    _ingest(hub, source, payload, recv_ns, max_bytes)
+                result.raw_payloads += 1
+            if hub.ingest_count != target:
+                result.starved_ticks += 1
+            for arm, on in (cmd.get("engage") or {}).items():
+                pipeline.request_engage(arm, bool(on))
+            info = pipeline.tick(t_ns)
+            if on_tick is not None:
+                on_tick(info)
+            if t_first is None:
+                t_first = t_ns
+            t_last = t_ns
+            if check:
+                _compare(result, cmd, pipeline.q_cmd, names, t_ns, tolerance_rad, max_reported)
+            result.ticks += 1
+    finally:
+        result.wall_s = time.perf_counter() - wall0
+        if recorder is not None:
+            written = recorder.stop()
+            recorder.close()
+            if written is not None and out is not None:
+                Path(written).replace(out)
+                result.out = str(out)
+        if tmpdir is not None:
+            tmpdir.cleanup()
+        pipeline.sim.close()
+    if t_first is not None:
+        result.sim_duration_s = (t_last - t_first) / 1e9 + pipeline.period_s
+    return result
+
+
+def _compare(
+    result: ReplayResult,
+    cmd: dict[str, Any],
+    q: np.ndarray,
+    names: tuple[str, ...],
+    t_ns: int,
+    tol: float,
+    max_reported: int,
+) -> None:
+    position = cmd["position"]
+    if type(position) is list and position == q.tolist():  # the usual case: identical
+        result.max_abs_diff_rad = max(result.max_abs_diff_rad, 0.0)
+        return
+    if None in position:
+        position = [np.nan if v is None else v for v in position]
+    recorded = np.array(position, dtype=np.float64)
+    if recorded.shape != q.shape:
+        raise RecordingError(
+            f"tick {result.ticks}: recorded command has {recorded.size} joints, "
+            f"this robot has {q.size}"
+        )
+    diff = np.abs(recorded - q)
+    diff[np.isnan(diff)] = np.inf
+    worst = float(diff.max()) if diff.size else 0.0
+    result.max_abs_diff_rad = max(result.max_abs_diff_rad, worst)
+    if worst > tol:
+        result.mismatched_ticks += 1
+        if len(result.first_mismatches) < max_reported:
+            j = int(np.argmax(diff))
+            result.first_mismatches.append(
+                Mismatch(result.ticks, t_ns, names[j], float(recorded[j]), float(q[j]))
+            )
+
+
+def format_diff(result: ReplayResult) -> str:
+    """A readable account of where a checked replay differed."""
+    lines = [
+        f"replay differs from the recording: {result.mismatched_ticks} of {result.ticks} ticks "
+        f"(largest difference {result.max_abs_diff_rad:.3g} rad)"
+    ]
+    if result.starved_ticks:
+        lines.append(
+            f"{result.starved_ticks} ticks could not be fed the samples they saw live "
+            "(the recording lost /input/raw messages, or a decoder rejected what it accepted live)"
+        )
+    for m in result.first_mismatches:
+        lines.append(
+            f"  tick {m.tick} (t={m.t_ns / 1e9:.3f} s): {m.joint} recorded {m.recorded:.6f}, "
+            f"replayed {m.replayed:.6f} (diff {abs(m.recorded - m.replayed):.3g})"
+        )
+    return "\n".join(lines)

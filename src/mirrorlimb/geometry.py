@@ -1,0 +1,252 @@
+"""Quaternion and rotation helpers, vectorised over leading axes.
+
+Quaternions are ``quat_xyzw`` (scalar last, the wire order of the paper's tables) everywhere
+inside MirrorLimb; MuJoCo's ``wxyz`` is converted only in ``sim``. All functions accept arrays
+of shape ``(..., 4)`` / ``(..., 3, 3)`` and return new arrays.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+F64 = NDArray[np.float64]
+
+IDENTITY_XYZW: F64 = np.array([0.0, 0.0, 0.0, 1.0])
+
+
+def normalize_xyzw(q_xyzw: NDArray[np.floating]) -> F64:
+    """Unit quaternion(s) with w >= 0 (one canonical sign)."""
+    q = np.asarray(q_xyzw, dtype=np.float64)
+    if q.shape == (4,):  # fast path for the per-tick single quaternion
+        x, y, z, w = q.tolist()
+        n = math.sqrt(x * x + y * y + z * z + w * w)
+        if w < 0.0:
+            n = -n
+        return np.array([x / n, y / n, z / n, w / n])
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    out: F64 = np.where(q[..., 3:4] < 0.0, -q, q)
+    return out
+
+
+def matrix_from_xyzw(q_xyzw: NDArray[np.floating]) -> F64:
+    """Rotation matrices ``(..., 3, 3)`` of unit quaternions ``(..., 4)``."""
+    q = np.asarray(q_xyzw, dtype=np.float64)
+    x, y, z, w = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    out = np.empty((*q.shape[:-1], 3, 3))
+    out[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    out[..., 0, 1] = 2 * (x * y - z * w)
+    out[..., 0, 2] = 2 * (x * z + y * w)
+    out[..., 1, 0] = 2 * (x * y + z * w)
+    out[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    out[..., 1, 2] = 2 * (y * z - x * w)
+    out[..., 2, 0] = 2 * (x * z - y * w)
+    out[..., 2, 1] = 2 * (y * z + x * w)
+    out[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return out
+
+
+def xyzw_from_matrix(R: NDArray[np.floating]) -> F64:
+    """Unit quaternions ``(..., 4)`` (w >= 0) of rotation matrices ``(..., 3, 3)``.
+
+    Shepperd's method: picks the largest of w, x, y, z to divide by, so it is accurate for
+    every rotation.
+    """
+    R = np.asarray(R, dtype=np.float64)
+    if R.shape == (3, 3):  # fast path for one matrix (per-tick FK): the same arithmetic
+        (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()
+        tr = r00 + r11 + r22
+        if math.isfinite(tr):
+            k = max(range(4), key=(tr, r00, r11, r22).__getitem__)  # first largest, as argmax
+            if k == 0:
+                sc = math.sqrt(max(1.0 + tr, 1e-300)) * 2.0
+                q4 = [(r21 - r12) / sc, (r02 - r20) / sc, (r10 - r01) / sc, 0.25 * sc]
+            elif k == 1:
+                sc = math.sqrt(max(1.0 + r00 - r11 - r22, 1e-300)) * 2.0
+                q4 = [0.25 * sc, (r01 + r10) / sc, (r02 + r20) / sc, (r21 - r12) / sc]
+            elif k == 2:
+                sc = math.sqrt(max(1.0 + r11 - r00 - r22, 1e-300)) * 2.0
+                q4 = [(r01 + r10) / sc, 0.25 * sc, (r12 + r21) / sc, (r02 - r20) / sc]
+            else:
+                sc = math.sqrt(max(1.0 + r22 - r00 - r11, 1e-300)) * 2.0
+                q4 = [(r02 + r20) / sc, (r12 + r21) / sc, 0.25 * sc, (r10 - r01) / sc]
+            return normalize_xyzw(np.array(q4))
+    m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
+    tr = m00 + m11 + m22
+    cand = np.stack([tr, m00, m11, m22], axis=-1)
+    k = np.argmax(cand, axis=-1)
+    q = np.empty((*R.shape[:-2], 4))
+    # Case w largest.
+    s = np.sqrt(np.maximum(1.0 + cand[..., 0], 1e-300)) * 2.0
+    qw = np.stack(
+        [
+            (R[..., 2, 1] - R[..., 1, 2]) / s,
+            (R[..., 0, 2] - R[..., 2, 0]) / s,
+            (R[..., 1, 0] - R[..., 0, 1]) / s,
+            0.25 * s,
+        ],
+        axis=-1,
+    )
+    s = np.sqrt(np.maximum(1.0 + m00 - m11 - m22, 1e-300)) * 2.0
+    qx = np.stack(
+        [
+            0.25 * s,
+            (R[..., 0, 1] + R[..., 1, 0]) / s,
+            (R[..., 0, 2] + R[..., 2, 0]) / s,
+            (R[..., 2, 1] - R[..., 1, 2]) / s,
+        ],
+        axis=-1,
+    )
+    s = np.sqrt(np.maximum(1.0 + m11 - m00 - m22, 1e-300)) * 2.0
+    qy = np.stack(
+        [
+            (R[..., 0, 1] + R[..., 1, 0]) / s,
+            0.25 * s,
+            (R[..., 1, 2] + R[..., 2, 1]) / s,
+            (R[..., 0, 2] - R[..., 2, 0]) / s,
+        ],
+        axis=-1,
+    )
+    s = np.sqrt(np.maximum(1.0 + m22 - m00 - m11, 1e-300)) * 2.0
+    qz = np.stack(
+        [
+            (R[..., 0, 2] + R[..., 2, 0]) / s,
+            (R[..., 1, 2] + R[..., 2, 1]) / s,
+            0.25 * s,
+            (R[..., 1, 0] - R[..., 0, 1]) / s,
+        ],
+        axis=-1,
+    )
+    q = np.where(
+        (k == 0)[..., None],
+        qw,
+        np.where((k == 1)[..., None], qx, np.where((k == 2)[..., None], qy, qz)),
+    )
+    return normalize_xyzw(q)
+
+
+#: A quaternion as a plain ``(x, y, z, w)`` tuple, for per-tick scalar math without arrays.
+QuatTuple = tuple[float, float, float, float]
+
+
+def multiply_tuple_xyzw(a: QuatTuple, b: QuatTuple) -> QuatTuple:
+    """Hamilton product ``a * b`` of plain tuples: the same arithmetic as
+    :func:`multiply_xyzw`'s single-quaternion path, operation for operation."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return (
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+        aw * bw - ax * bx - ay * by - az * bz,
+    )
+
+
+def multiply_xyzw(a_xyzw: NDArray[np.floating], b_xyzw: NDArray[np.floating]) -> F64:
+    """Hamilton product ``a * b`` (rotation b first, then a)."""
+    a = np.asarray(a_xyzw, dtype=np.float64)
+    b = np.asarray(b_xyzw, dtype=np.float64)
+    if a.shape == (4,) and b.shape == (4,):
+        ax, ay, az, aw = a.tolist()
+        bx, by, bz, bw = b.tolist()
+        return np.array(
+            [
+                aw * bx + ax * bw + ay * bz - az * by,
+                aw * by - ax * bz + ay * bw + az * bx,
+                aw * bz + ax * by - ay * bx + az * bw,
+                aw * bw - ax * bx - ay * by - az * bz,
+            ]
+        )
+    ax, ay, az, aw = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bx, by, bz, bw = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    return np.stack(
+        [
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ],
+        axis=-1,
+    )
+
+
+def conjugate_xyzw(q_xyzw: NDArray[np.floating]) -> F64:
+    """Inverse of unit quaternion(s)."""
+    q = np.array(q_xyzw, dtype=np.float64)
+    q[..., :3] *= -1.0
+    return q
+
+
+def xyzw_from_rotvec(rotvec: NDArray[np.floating]) -> F64:
+    """Quaternion of a rotation vector (axis * angle, rad)."""
+    v = np.asarray(rotvec, dtype=np.float64)
+    if v.shape == (3,):
+        x, y, z = v.tolist()
+        ang = math.sqrt(x * x + y * y + z * z)
+        k = math.sin(0.5 * ang) / ang if ang > 1e-12 else 0.5
+        return np.array([x * k, y * k, z * k, math.cos(0.5 * ang)])
+    angle = np.linalg.norm(v, axis=-1, keepdims=True)
+    half = 0.5 * angle
+    # sin(half)/angle -> 0.5 as angle -> 0
+    scale = np.where(angle > 1e-12, np.sin(half) / np.maximum(angle, 1e-300), 0.5)
+    return np.concatenate([v * scale, np.cos(half)], axis=-1)
+
+
+def rotvec_from_xyzw(q_xyzw: NDArray[np.floating]) -> F64:
+    """Rotation vector (axis * angle, angle in [0, pi]) of unit quaternion(s)."""
+    q = normalize_xyzw(q_xyzw)
+    if q.shape == (4,):
+        x, y, z, w = q.tolist()
+        sn = math.sqrt(x * x + y * y + z * z)
+        k = 2.0 * math.atan2(sn, w) / sn if sn > 1e-12 else 2.0
+        return np.array([x * k, y * k, z * k])
+    v = q[..., :3]
+    s = np.linalg.norm(v, axis=-1, keepdims=True)
+    angle = 2.0 * np.arctan2(s, q[..., 3:4])
+    scale = np.where(s > 1e-12, angle / np.maximum(s, 1e-300), 2.0)
+    return v * scale
+
+
+def angle_between_xyzw(a_xyzw: NDArray[np.floating], b_xyzw: NDArray[np.floating]) -> F64:
+    """Geodesic angle (rad, in [0, pi]) between orientations."""
+    d = np.abs(np.sum(np.asarray(a_xyzw) * np.asarray(b_xyzw), axis=-1))
+    return np.asarray(2.0 * np.arccos(np.clip(d, 0.0, 1.0)), dtype=np.float64)
+
+
+def matrix_from_rpy(rpy: Sequence[float] | F64) -> F64:
+    """URDF roll-pitch-yaw (fixed X, Y, Z) -> rotation matrix Rz(y) Ry(p) Rx(r)."""
+    r, p, y = (float(v) for v in rpy)
+    cr, sr, cp, sp, cy, sy = (
+        math.cos(r),
+        math.sin(r),
+        math.cos(p),
+        math.sin(p),
+        math.cos(y),
+        math.sin(y),
+    )
+    return np.array(
+        [
+            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+            [-sp, cp * sr, cp * cr],
+        ]
+    )
+
+
+def rpy_from_matrix(R: F64) -> F64:
+    """Rotation matrix -> URDF roll-pitch-yaw (inverse of :func:`matrix_from_rpy`)."""
+    p = math.atan2(-R[2, 0], math.hypot(R[0, 0], R[1, 0]))
+    r = math.atan2(R[2, 1], R[2, 2])
+    y = math.atan2(R[1, 0], R[0, 0])
+    return np.array([r, p, y])
+
+
+def matrix_from_axis_angle(axis: F64, angle: float) -> F64:
+    """Rotation by ``angle`` (rad) about ``axis`` (any length), Rodrigues' formula."""
+    a = axis / np.linalg.norm(axis)
+    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    out: F64 = np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * (K @ K)
+    return out

@@ -1,0 +1,1 @@
+"""A synthetic operator speaking the real protocols (demo, tests, benchmarks) and its hand."""
