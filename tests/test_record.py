@@ -135,6 +135,7 @@ def _one_of_each(t_ns: int) -> list[tuple[str, Any, dict[str, Any]]]:
         ("/state/joints", {"names": ["j1", "j2"], "position": [0.1, 0.2], "velocity": [0, 1]}),
         ("/tf", ms.frame_transforms(t_ns, [("world", "pelvis", (0, 0, 0.8), (0, 0, 0, 1))])),
         ("/metrics", {"tick_duration_ms": 0.9, "input_to_command_ms": 12.5, "ticks": 3}),
+        ("/task", {"event": "lifted", "outcome": {"success": False, "state": "lifted"}}),
     ]
     items: list[tuple[str, Any, dict[str, Any]]] = [(t, m, m) for t, m in dicts]
     items.append(("/input/handle", hf, encode_handle_frame(hf)))

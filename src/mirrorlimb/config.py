@@ -139,7 +139,13 @@ class TeleopConfig:
         choices=("auto", "handle", "hand"),
         doc="input of the right arm; auto = controller when one is tracked, else the hand",
     )
-    motion_scale: float = _f(1.0, lo=0.05, hi=10.0, doc="robot motion per metre of hand motion")
+    motion_scale: float = _f(
+        0.0,
+        lo=0.0,
+        hi=10.0,
+        doc="robot motion per metre of operator motion (rotations stay 1:1); "
+        "0 = the robot definition's [teleop] motion_scale",
+    )
     position_only: bool = _f(False, doc="ignore input orientation (3-D IK)")
     engage_button: int = _f(1, lo=0, hi=15, doc="xr-standard button held to engage (1 squeeze)")
     engage_threshold: float = _f(0.5, lo=0.05, hi=1.0, doc="button value that counts as held")
@@ -312,6 +318,15 @@ class RecordConfig:
 
 
 @dataclass(frozen=True)
+class TaskConfig:
+    """The robot's task and its scene layouts."""
+
+    seed: int = _f(
+        0, lo=0, hi=2**31 - 1, doc="layout seed of the first episode; a reset takes the next"
+    )
+
+
+@dataclass(frozen=True)
 class Config:
     """The effective configuration of one daemon."""
 
@@ -325,6 +340,7 @@ class Config:
     retarget: RetargetConfig = field(default_factory=RetargetConfig)
     sim: SimConfig = field(default_factory=SimConfig)
     record: RecordConfig = field(default_factory=RecordConfig)
+    task: TaskConfig = field(default_factory=TaskConfig)
 
 
 def _type_name(tp: Any) -> str:

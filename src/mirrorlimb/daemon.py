@@ -402,7 +402,8 @@ class Daemon:
             await self.udp.close()
         await asyncio.to_thread(self.control.stop)
         await asyncio.to_thread(self.cameras.close)
-        saved = await asyncio.to_thread(self.recorder.stop)
+        final = self._final_metadata()
+        saved = await asyncio.to_thread(lambda: self.recorder.stop(final_metadata=final))
         if saved is not None:
             self._episode_done(saved)
         self.recorder.close()
@@ -450,12 +451,11 @@ class Daemon:
             # is the first after this state (replay starts from it exactly). Opening the
             # file takes a few ms; the control loop waits that long once.
             with self.control.lock:
-                state = self.pipeline.initial_state()
-                path = rec.start(metadata={"initial_state": state})
+                path = rec.start(metadata=self._episode_metadata())
             log.info("recording %s", path)
             return {"ok": True, "recording": True, "file": str(path)}
         if action == "stop":
-            saved = rec.stop()
+            saved = rec.stop(final_metadata=self._final_metadata())
             if saved is None:
                 return {"ok": False, "error": "not recording"}
             self._episode_done(saved)
@@ -466,6 +466,27 @@ class Daemon:
             rec.discard()
             return {"ok": True, "recording": False, "discarded": True}
         raise ValueError(f"unknown record action {action!r}: start, stop or discard")
+
+    def _episode_metadata(self) -> dict[str, Any]:
+        """The start metadata: replay's initial state, the scene (seed, layout), the task.
+        Called between ticks (under the control lock)."""
+        p = self.pipeline
+        meta: dict[str, Any] = {
+            "initial_state": p.initial_state(),
+            "scene": p.scene_state(),
+            "motion_scale": p.motion_scale,
+        }
+        if p.task is not None:
+            meta["task"] = p.task.task.text
+        return meta
+
+    def _final_metadata(self) -> dict[str, Any]:
+        """The end metadata: the task's outcome, judged from the simulated objects."""
+        p = self.pipeline
+        if p.task is None:
+            return {}
+        with self.control.lock:
+            return {"outcome": p.task.outcome()}
 
     def _episode_done(self, path: Path) -> None:
         self.last_episode = path

@@ -24,6 +24,7 @@ long the stages took (reported, never used to decide anything).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections import deque
@@ -43,19 +44,24 @@ from mirrorlimb.control.records import (
     MetricsRecord,
     StateRecord,
     TargetRecord,
+    TaskRecord,
     TransformsRecord,
 )
 from mirrorlimb.control.retarget import DexRetargeter, GripperMapper, make_retargeter
+from mirrorlimb.control.task import TaskMonitor, object_rows
 from mirrorlimb.control.teleop import ArmIntent, ArmTeleop, Event, Source
 from mirrorlimb.geometry import F64
 from mirrorlimb.inputs.hub import InputHub, Sample, SlotSnapshot
 from mirrorlimb.robots import Robot
+from mirrorlimb.robots.task import Layout, layout_json, sample_layout
 from mirrorlimb.sim.simulation import Sim
 from mirrorlimb.wire.schema import HandFrame, HandleFrame
 
 STAGES = ("teleop", "gate", "ik", "retarget", "physics", "record")
 N_ARM_THETA = 4
 N_HAND_THETA = 22
+#: /tf every this many ticks (at 100 Hz: 50 Hz)
+TF_EVERY_TICKS = 2
 
 
 class RecorderLike(Protocol):
@@ -83,6 +89,8 @@ class TickInfo:
     input_recv_ns: int | None = None  # receive time of the newest fresh sample this tick used
     nonfinite_blocked: int = 0
     engage: dict[str, bool] = field(default_factory=dict)
+    reset_seed: int | None = None  # a scene reset applied at the start of this tick
+    task_event: str | None = None  # the task monitor's event this tick (lifted, success, ...)
 
 
 @dataclass
@@ -139,6 +147,10 @@ class Pipeline:
         self.n_substeps = max(1, round(self.period_s / robot.physics_dt_s))
         self.stale_ns = int(cfg.control.stale_timeout_ms * 1e6)
         self.ik = ArmIK(robot.pin_model, robot.arms, cfg.ik)
+        # operator motion -> robot motion: the config's, or (0) the robot definition's
+        scale = cfg.teleop.motion_scale or robot.definition.motion_scale
+        self.motion_scale = scale
+        teleop_cfg = dataclasses.replace(cfg.teleop, motion_scale=scale)
         n = len(robot.joint_names)
         self.q_cmd = robot.q_home_rad.copy()
         self.q_des = robot.q_home_rad.copy()
@@ -156,7 +168,7 @@ class Pipeline:
             self.arms[spec.name] = _Arm(
                 spec.name,
                 idx,
-                ArmTeleop(cfg.teleop, spec.name, home_pos, self.rate_hz),
+                ArmTeleop(teleop_cfg, spec.name, home_pos, self.rate_hz),
                 ArmGate(cfg.gate, N_ARM_THETA, len(idx), self.stale_ns),
             )
         self.hands: dict[str, _Hand] = {}
@@ -170,10 +182,21 @@ class Pipeline:
             )
         self._snap = SlotSnapshot()
         self._engage_requests: deque[tuple[str, bool]] = deque()
+        self._reset_requests: deque[int] = deque()
+        self._reachable: dict[str, bool] = {}
         self._targets: dict[str, ArmTarget | None] = {}
         self.info = TickInfo()
         self.ticks = 0
         self.sim.reset(self.q_cmd)
+        # the scene: objects, the task and its layout (drawn from a seed)
+        self._obj_poses = self.sim.object_poses()
+        self.task_def = robot.definition.task
+        self.task: TaskMonitor | None = None
+        self.scene_seed: int | None = None
+        self.layout: Layout = {}
+        if self.task_def is not None:
+            self.task = TaskMonitor(self.task_def, self.sim.object_names)
+            self._lay_out(cfg.task.seed)
 
     # -- state -------------------------------------------------------------------------------
 
@@ -186,6 +209,66 @@ class Pipeline:
         if arm not in self.arms:
             raise ValueError(f"arm {arm!r}: this robot's arms are {sorted(self.arms)}")
         self._engage_requests.append((arm, bool(engaged)))
+
+    def request_reset(self, seed: int | None = None) -> int:
+        """Put the robot home and lay the scene out anew from ``seed`` (default: the next
+        one); thread-safe. Applied at the start of the next tick and recorded with it, so
+        replay applies it at the same tick. Refused (ValueError) while an arm is engaged."""
+        engaged = [side for side, on in self.engaged().items() if on]
+        if engaged:
+            raise ValueError(f"reset refused: arm {', '.join(engaged)} engaged; release it first")
+        if seed is None:
+            seed = (self.scene_seed + 1) if self.scene_seed is not None else self.cfg.task.seed
+        self.queue_reset(seed)
+        return int(seed)
+
+    def queue_reset(self, seed: int) -> None:
+        """Queue a reset to ``seed`` for the next tick without the engaged check (replay: the
+        recording says it was applied there)."""
+        self._reset_requests.append(int(seed))
+
+    def _lay_out(self, seed: int) -> None:
+        """Objects to the layout of ``seed``, at rest; the task starts over."""
+        self.scene_seed = seed
+        if self.task_def is None:
+            return
+        self.layout = sample_layout(self.task_def, seed)
+        self.sim.set_object_poses(self.layout)
+        if self.task is not None:
+            self.sim.object_poses(self._obj_poses)
+            self.task.start(int(self.sim.data.time * 1e9), self._obj_poses, seed)
+
+    def _apply_reset(self, seed: int) -> None:
+        self.q_cmd[:] = self.robot.q_home_rad
+        self.q_des[:] = self.robot.q_home_rad
+        self.sim.reset(self.q_cmd)
+        self._reachable.clear()
+        self._lay_out(seed)
+
+    def scene_state(self) -> dict[str, Any]:
+        """The scene's seed and layout (episode metadata, status)."""
+        return {"seed": self.scene_seed, "layout": layout_json(self.layout)}
+
+    def object_state(self) -> dict[str, Any]:
+        """Every free object's pose (world = robot frame, quat_xyzw), for status."""
+        poses = self.sim.object_poses()
+        return {
+            n: {
+                "position": poses[i, :3].round(5).tolist(),
+                "orientation": poses[i, 3:].round(5).tolist(),
+            }
+            for i, n in enumerate(self.sim.object_names)
+        }
+
+    def _obj_poses_now(self) -> F64:
+        if self.task is None:  # without a task nothing refreshed the buffer this tick
+            self.sim.object_poses(self._obj_poses)
+        return self._obj_poses
+
+    def arm_reachable(self, side: str) -> bool:
+        """Whether the arm's last IK solve reached its target (1 mm / 1 deg by the IK's own
+        tolerances); True while the arm has no target."""
+        return self._reachable.get(side, True)
 
     def engaged(self) -> dict[str, bool]:
         return {side: a.teleop.intent.engaged for side, a in self.arms.items()}
@@ -239,6 +322,12 @@ class Pipeline:
         info.input_to_command_ns = None
         info.input_recv_ns = None
         info.engage.clear()
+        info.reset_seed = None
+        info.task_event = None
+        while self._reset_requests:
+            seed = self._reset_requests.popleft()
+            self._apply_reset(seed)
+            info.reset_seed = seed
         while self._engage_requests:
             arm_name, on = self._engage_requests.popleft()
             self.arms[arm_name].teleop.request_engage(on)
@@ -301,6 +390,7 @@ class Pipeline:
             t3 = time.perf_counter_ns()
             for side in targets:
                 arm = self.arms[side]
+                self._reachable[side] = result.arms[side].converged
                 decision = arm.gate.post(t_ns, result.q_rad[arm.idx])
                 info.decisions[side] = decision
                 if decision.execute:
@@ -336,6 +426,11 @@ class Pipeline:
             info.input_to_command_ns = start + (t6 - t0) - newest_recv
             info.input_recv_ns = newest_recv
         self.sim.step(self.n_substeps)
+        if self.task is not None:
+            self.sim.object_poses(self._obj_poses)
+            info.task_event = self.task.step(
+                int(self.sim.data.time * 1e9), self._obj_poses, self.sim.object_speeds()
+            )
         t7 = time.perf_counter_ns()
         stage["physics"] = t7 - t6
         # the command application is part of "gate" safety work; count it with retarget
@@ -472,13 +567,25 @@ class Pipeline:
                 info.ingest_count,
                 self.robot.joint_names if info.index == 0 else None,
                 dict(info.engage) if info.engage else None,
+                info.reset_seed,
             ),
         )
         q = self.sim.q_rad(self._q_meas)
         rec.write("/state/joints", t_ns, StateRecord(q.copy(), self.sim.qd_rad_s()))
-        if info.index % 5 == 0:
+        if info.index % TF_EVERY_TICKS == 0:  # 50 Hz at 100 Hz: wrists and every free object
             rows = tuple(("world", f"{side}_wrist", *self.sim.ee_pose(side)) for side in self.arms)
+            rows += object_rows(self.sim.object_names, self._obj_poses_now())
             rec.write("/tf", t_ns, TransformsRecord(t_ns, rows))
+        if self.task is not None and (info.task_event is not None or info.reset_seed is not None):
+            rec.write(
+                "/task",
+                t_ns,
+                TaskRecord(
+                    "reset" if info.task_event is None else info.task_event,
+                    self.task.outcome(),
+                    self.scene_state() if info.reset_seed is not None else None,
+                ),
+            )
         rec.write(
             "/metrics",
             t_ns,

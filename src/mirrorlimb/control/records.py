@@ -43,6 +43,16 @@ class CommandRecord(NamedTuple):
     ingest_count: int
     names: tuple[str, ...] | None
     engage: Mapping[str, bool] | None
+    reset_seed: int | None = None
+
+
+class TaskRecord(NamedTuple):
+    """``/task``: a task event (``reset``, ``lifted``, ``dropped``, ``success``), the outcome so
+    far and, on a reset, the new scene (seed and layout)."""
+
+    event: str
+    outcome: Mapping[str, Any]
+    scene: Mapping[str, Any] | None
 
 
 class StateRecord(NamedTuple):

@@ -73,7 +73,8 @@ class EpisodeReader:
 
     Iterate :meth:`messages`; afterwards ``complete`` says whether the footer was reached,
     ``truncated`` whether the file ended without one (killed recorder), ``truncation`` why the
-    reading stopped, and ``metadata`` holds the ``mirrorlimb`` metadata record.
+    reading stopped, and ``metadata`` holds the ``mirrorlimb`` metadata: the record written at
+    the start, updated by the one written at the end (``outcome``), if the reading got there.
     """
 
     path: Path
@@ -86,6 +87,7 @@ class EpisodeReader:
         """``(topic, log_time_ns, json_bytes)`` of ``topics`` (all when None), in file order."""
         self.complete = self.truncated = False
         self.truncation = None
+        self.metadata = {}
         with open(self.path, "rb") as f:
             try:
                 mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
@@ -135,9 +137,12 @@ class EpisodeReader:
                     channels[channel_id] = mm[at : at + n].decode()
                 elif opcode == Opcode.METADATA:
                     name, values = _metadata(mm, body)
-                    if name == METADATA_NAME:
-                        self.metadata = values
+                    if name == METADATA_NAME:  # a later one (the outcome) adds to the first
+                        self.metadata.update(values)
                 elif opcode == Opcode.FOOTER:
+                    if mm[nxt : nxt + len(MAGIC)] != MAGIC:
+                        self._stop(nxt, "no closing MCAP magic after the footer")
+                        return
                     self.complete = True
                     return
             except (ValueError, struct.error, UnicodeDecodeError) as exc:
@@ -218,6 +223,15 @@ def read_metadata(path: str | Path) -> dict[str, str]:
     if not reader.metadata:
         raise RecordingError(f"{path}: no mirrorlimb metadata record (not a MirrorLimb episode)")
     return reader.metadata
+
+
+def read_outcome(path: str | Path) -> dict[str, Any] | None:
+    """The episode's task outcome (written when it was finished), or None if it has none."""
+    reader = open_episode(path)
+    for _ in reader.messages(set()):
+        pass
+    text = reader.metadata.get("outcome")
+    return None if text is None else dict(json.loads(text))
 
 
 def image_bytes(message: Mapping[str, Any]) -> bytes:

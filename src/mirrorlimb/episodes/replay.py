@@ -11,7 +11,8 @@ Exactness: every recorded tick (``/command/joints``) carries the hub's ingest co
 before replaying that tick, payloads are fed until the replayed hub has taken in the same number
 of samples, so each tick sees exactly the samples it saw live. The pipeline starts from the
 state recorded in the episode's metadata (``initial_state``: commanded and simulated joints),
-and engage requests from the page or the API are applied at the ticks that recorded them.
+and engage and scene-reset requests from the page or the API are applied at the ticks that
+recorded them.
 An episode that starts with the daemon (``serve --record``, ``demo``) or while both arms are
 disengaged therefore replays identically: same input, same commands (the check's default
 tolerance is 1e-9 rad). One started while an arm is engaged starts with teleop and gate state
@@ -210,6 +211,8 @@ def replay(
                 result.raw_payloads += 1
             if hub.ingest_count != target:
                 result.starved_ticks += 1
+            if cmd.get("reset") is not None:  # a scene reset recorded with this tick
+                pipeline.queue_reset(int(cmd["reset"]))
             for arm, on in (cmd.get("engage") or {}).items():
                 pipeline.request_engage(arm, bool(on))
             info = pipeline.tick(t_ns)

@@ -29,6 +29,7 @@ from mirrorlimb.control.records import (
     MetricsRecord,
     StateRecord,
     TargetRecord,
+    TaskRecord,
     TransformsRecord,
 )
 
@@ -224,6 +225,21 @@ METRICS: Final[JsonSchema] = {
     "additionalProperties": {"type": ["number", "integer", "boolean", "string", "null"]},
 }
 
+TASK: Final[JsonSchema] = {
+    "type": "object",
+    "title": "mirrorlimb.TaskEvent",
+    "description": (
+        "A task event (reset, lifted, dropped, success) judged from the simulated object "
+        "poses, the outcome so far and, on a reset, the new scene (seed and layout)."
+    ),
+    "properties": {
+        "event": {"enum": ["reset", "lifted", "dropped", "success"]},
+        "outcome": {"type": "object"},
+        "scene": {"type": "object"},
+    },
+    "required": ["event", "outcome"],
+}
+
 #: Fixed topics -> schema; ``/camera/<name>`` uses COMPRESSED_IMAGE.
 TOPIC_SCHEMAS: Final[Mapping[str, JsonSchema]] = {
     "/input/raw": RAW_INPUT,
@@ -237,6 +253,7 @@ TOPIC_SCHEMAS: Final[Mapping[str, JsonSchema]] = {
     "/state/joints": JOINTS,
     "/tf": FRAME_TRANSFORMS,
     "/metrics": METRICS,
+    "/task": TASK,
 }
 CAMERA_PREFIX: Final = "/camera/"
 
@@ -369,6 +386,15 @@ def _command_record(r: CommandRecord) -> dict[str, Any]:
         out["names"] = r.names
     if r.engage:
         out["engage"] = dict(r.engage)
+    if r.reset_seed is not None:
+        out["reset"] = r.reset_seed
+    return out
+
+
+def _task_record(r: TaskRecord) -> dict[str, Any]:
+    out: dict[str, Any] = {"event": r.event, "outcome": dict(r.outcome)}
+    if r.scene is not None:
+        out["scene"] = dict(r.scene)
     return out
 
 
@@ -400,6 +426,7 @@ RECORD_MESSAGES: dict[type, Callable[[Any], dict[str, Any]]] = {
     StateRecord: _state_record,
     TransformsRecord: _transforms_record,
     MetricsRecord: _metrics_record,
+    TaskRecord: _task_record,
 }
 
 

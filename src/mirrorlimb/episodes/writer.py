@@ -198,6 +198,7 @@ class _Episode:
         self.chunk_bytes = 0
         self.chunk_opened_s = 0.0
         self.stop_requested = False
+        self.final_metadata: dict[str, str] = {}
         self.finished = False
 
 
@@ -425,14 +426,24 @@ class Recorder:
             raise
         return episode
 
-    def stop(self, timeout_s: float = 30.0) -> Path | None:
+    def stop(
+        self, timeout_s: float = 30.0, final_metadata: Mapping[str, Any] | None = None
+    ) -> Path | None:
         """Drain the queue, finish the file (summary, indexes, footer); idempotent.
+
+        ``final_metadata`` (e.g. the task's ``outcome``) goes into a second ``mirrorlimb``
+        metadata record at the end of the file, which readers merge into the first.
 
         Blocks until the writer thread is done, at most ``timeout_s`` (a hung disk): call it
         off the event loop. Returns the episode path (also after a write failure: the file
         then ends at its last good chunk), or None if no episode was started.
         """
         with self._lifecycle:
+            if final_metadata and self._episode is not None:
+                self._episode.final_metadata = {
+                    k: v if isinstance(v, str) else json.dumps(v, default=_json_default)
+                    for k, v in final_metadata.items()
+                }
             return self._stop_locked(timeout_s)
 
     def _stop_locked(self, timeout_s: float = 30.0) -> Path | None:
@@ -633,6 +644,8 @@ class Recorder:
             self._bytes = ep.stream.tell()
 
     def _finish(self, ep: _Episode) -> None:
+        if ep.final_metadata:  # a second "mirrorlimb" record: readers merge it (the outcome)
+            ep.writer.add_metadata(METADATA_NAME, ep.final_metadata)
         ep.writer.finish()  # type: ignore[no-untyped-call]
         ep.stream.flush()
         with self._stats_lock:

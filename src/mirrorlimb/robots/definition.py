@@ -20,6 +20,7 @@ import numpy as np
 from mirrorlimb.errors import RobotError
 from mirrorlimb.geometry import F64
 from mirrorlimb.robots.spec import ArmSpec, HandSpec
+from mirrorlimb.robots.task import TaskDef, parse_task
 
 ERD_PACKAGE = "example-robot-data"
 
@@ -143,6 +144,9 @@ class RobotDef:
     actuators: tuple[ActuatorGroup, ...]
     cameras: tuple[CameraDef, ...]
     v_max_rad_s: dict[str, float] = field(default_factory=dict)
+    #: operator motion -> robot motion for this robot (``teleop.motion_scale`` 0 takes it)
+    motion_scale: float = 1.0
+    task: TaskDef | None = None
 
 
 def _vec(where: str, value: Any, n: int) -> F64:
@@ -198,6 +202,7 @@ def parse_robot_toml(name: str, folder: Path) -> RobotDef:
     known = {
         "description", "urdf", "scene", "physics_dt_s", "base", "mesh_replace", "lock",
         "frames", "arms", "hands", "home_q_rad", "actuators", "cameras", "v_max_rad_s",
+        "teleop", "task",
     }  # fmt: skip
     extra = sorted(set(raw) - known)
     if extra:
@@ -206,6 +211,7 @@ def parse_robot_toml(name: str, folder: Path) -> RobotDef:
     try:
         base = _table(f"{w} [base]", raw.get("base", {}), {"pos_m", "rpy_rad"})
         lock = _table(f"{w} [lock]", raw.get("lock", {}), {"joints", "q_rad"})
+        teleop = _table(f"{w} [teleop]", raw.get("teleop", {}), {"motion_scale"})
         for key, allowed in _SUBTABLE_KEYS.items():
             for item in raw.get(key, []):
                 _table(f"{w} [[{key}]]", item, allowed)
@@ -279,6 +285,12 @@ def parse_robot_toml(name: str, folder: Path) -> RobotDef:
             actuators=actuators,
             cameras=cameras,
             v_max_rad_s=_num_table(f"{w} v_max_rad_s", raw.get("v_max_rad_s", {})),
+            motion_scale=_num(f"{w} teleop.motion_scale", teleop.get("motion_scale", 1.0), lo=0.05),
+            task=(
+                parse_task(f"{w} [task]", raw["task"], {a.name for a in arms})
+                if "task" in raw
+                else None
+            ),
         )
     except KeyError as exc:
         raise RobotError(f"{path}: missing key {exc}") from exc

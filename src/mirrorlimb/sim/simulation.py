@@ -58,6 +58,18 @@ class Sim:
         self.camera_names: tuple[str, ...] = tuple(
             mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(m.ncam)
         )
+        # free bodies (scene objects): name, qpos address of their free joint, body id
+        objects = []
+        for j in range(m.njnt):
+            if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE:
+                bid = int(m.jnt_bodyid[j])
+                name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, bid)
+                objects.append((name, int(m.jnt_qposadr[j]), int(m.jnt_dofadr[j]), bid))
+        self.object_names: tuple[str, ...] = tuple(o[0] for o in objects)
+        self._obj_qadr = np.array([o[1] for o in objects], dtype=np.intp)
+        self._obj_dadr = np.array([o[2] for o in objects], dtype=np.intp)
+        self._obj_body = np.array([o[3] for o in objects], dtype=np.intp)
+        self._obj_pose = np.zeros((len(objects), 7))
         self._renderers: dict[tuple[str, int, int], mujoco.Renderer] = {}
         self._closed = False
         self.reset()
@@ -183,6 +195,44 @@ class Sim:
             raise RobotError(f"no body {name!r}")
         pos: F64 = self.data.xpos[bid].copy()
         return pos
+
+    # -- scene objects -------------------------------------------------------------------
+
+    def object_poses(self, out: F64 | None = None) -> F64:
+        """World poses of the free objects, (n_objects, 7): position m then quat_xyzw, in
+        ``object_names`` order. New array unless ``out`` is given (then filled and returned)."""
+        res = self._obj_pose if out is None else out
+        if self._obj_body.size:
+            d = self.data
+            res[:, :3] = d.xpos[self._obj_body]
+            wxyz = d.xquat[self._obj_body]
+            res[:, 3:6] = wxyz[:, 1:]
+            res[:, 6] = wxyz[:, 0]
+        return res.copy() if out is None else res
+
+    def object_speeds(self) -> F64:
+        """Linear speed of each free object, m/s (n_objects,)."""
+        if not self._obj_dadr.size:
+            return np.zeros(0)
+        v = self.data.qvel[self._obj_dadr[:, None] + np.arange(3)]
+        out: F64 = np.sqrt((v * v).sum(axis=1))
+        return out
+
+    def set_object_poses(self, poses: Mapping[str, tuple[Any, Any]]) -> None:
+        """Place objects (name -> (position (3,) m, quat_xyzw (4,))) at rest; unknown names are
+        a RobotError naming the valid ones. Others stay where they are."""
+        index = {n: i for i, n in enumerate(self.object_names)}
+        d = self.data
+        for name, (pos, quat) in poses.items():
+            i = index.get(name)
+            if i is None:
+                raise RobotError(f"no object {name!r}; objects: {', '.join(self.object_names)}")
+            a, v = int(self._obj_qadr[i]), int(self._obj_dadr[i])
+            x, y, z, w = (float(c) for c in quat)
+            d.qpos[a : a + 3] = [float(c) for c in pos]
+            d.qpos[a + 3 : a + 7] = [w, x, y, z]
+            d.qvel[v : v + 6] = 0.0
+        mujoco.mj_forward(self.model, d)
 
     def state(self) -> dict[str, Any]:
         """The world's dynamic state as plain lists (what :meth:`restore` takes back)."""
