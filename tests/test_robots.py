@@ -188,7 +188,7 @@ def test_collision_classes(loaded: dict[str, tuple[Robot, mujoco.MjModel]]) -> N
         }
 
     ((hand_ct, hand_ca),) = bits("left_hand_index_1_link")
-    ((box_ct, box_ca),) = bits("box_red")
+    ((box_ct, box_ca),) = bits("box")
     ((torso_ct, torso_ca),) = bits("torso_link")
     assert hand_ct & box_ca and box_ct & hand_ca  # hands touch objects
     assert not (hand_ct & torso_ca) and not (torso_ct & hand_ca)  # default: no arm/torso contact
@@ -264,10 +264,10 @@ def test_scene_fragment_names_are_kept_and_checked(
 ) -> None:
     _, m = loaded["panda"]
     for obj, name in (
-        (mujoco.mjtObj.mjOBJ_BODY, "box_red"),
+        (mujoco.mjtObj.mjOBJ_BODY, "box"),
         (mujoco.mjtObj.mjOBJ_GEOM, "table_top"),
         (mujoco.mjtObj.mjOBJ_MATERIAL, "table_wood"),
-        (mujoco.mjtObj.mjOBJ_JOINT, "can_blue"),
+        (mujoco.mjtObj.mjOBJ_JOINT, "can"),
     ):
         assert mujoco.mj_name2id(m, obj, name) >= 0, name
     folder = tmp_path / "panda_bad_scene"
@@ -275,8 +275,66 @@ def test_scene_fragment_names_are_kept_and_checked(
     scene = folder / "scene.xml"
     scene.write_text(
         scene.read_text().replace(
-            "</worldbody>", '</worldbody><actuator><motor joint="can_blue"/></actuator>'
+            "</worldbody>", '</worldbody><actuator><motor joint="can"/></actuator>'
         )
     )
     with pytest.raises(RobotError, match="actuators"):
         load_robot_dir(folder).build_mjmodel()
+
+
+def test_grasp_physics_reach_the_model(loaded: dict[str, tuple[Robot, mujoco.MjModel]]) -> None:
+    """[physics], [hand_contact] and actuator forcerange from robot.toml land in MuJoCo."""
+    r, m = loaded["panda"]
+    assert m.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC and m.opt.impratio == 10.0
+    hand = r.hand_links()
+    assert {"panda_hand", "panda_leftfinger", "panda_rightfinger"} <= hand
+    assert "panda_link7" not in hand
+    c = r.definition.hand_contact
+    assert c.solref is not None and c.solimp is not None and c.friction is not None
+    n = 0
+    for g in range(m.ngeom):
+        if not m.geom_contype[g]:
+            continue
+        body = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, m.geom_bodyid[g])
+        if body in hand:
+            n += 1
+            assert m.geom_condim[g] == c.condim
+            assert np.allclose(m.geom_solref[g], c.solref)
+            assert np.allclose(m.geom_solimp[g], c.solimp)
+            assert np.allclose(m.geom_friction[g], c.friction)
+        elif body == "panda_link7":  # an arm link keeps MuJoCo's defaults
+            assert m.geom_condim[g] == 3 and np.allclose(m.geom_solref[g], [0.02, 1.0])
+    assert n >= 3
+    act = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, "panda_finger_joint1")
+    assert np.allclose(m.actuator_forcerange[act], [-20.0, 20.0])  # toml, not the URDF's 100
+    act = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, "panda_joint1")
+    assert np.allclose(m.actuator_forcerange[act], [-87.0, 87.0])  # URDF effort
+
+
+@pytest.mark.parametrize(
+    ("snippet", "match"),
+    [
+        ('[physics]\ncone = "round"\n', "cone"),
+        ("[physics]\nimpratio = 0.5\n", "impratio"),
+        ("[physics]\nnoslip_iterations = -1\n", "noslip_iterations"),
+        ("[physics]\nsubsteps = 2\n", "unknown keys"),
+        ("[hand_contact]\ncondim = 5\n", "condim"),
+        ("[hand_contact]\nfriction = [1.0, 0.01]\n", "friction"),
+        ("[hand_contact]\nfriction = [0.0, 0.01, 0.001]\n", "friction"),
+        ("[hand_contact]\nsolref = [0.0, 1.0]\n", "solref"),
+        ("[hand_contact]\nsolimp = [0.99, 0.95, 0.001, 0.5, 2.0]\n", "solimp"),
+        ("[hand_contact]\nmargin = -0.001\n", "margin"),
+    ],
+)
+def test_bad_grasp_physics_is_a_robot_error(tmp_path: Path, snippet: str, match: str) -> None:
+    folder = tmp_path / "bad_physics"
+    shutil.copytree(robots.robot_defs_dir() / "panda", folder)
+    toml = folder / "robot.toml"
+    text = toml.read_text()
+    start, end = text.index("[physics]"), text.index("[base]")
+    toml.write_text(text[:start] + snippet + "\n" + text[end:])
+    with pytest.raises(RobotError, match=match):
+        load_robot_dir(folder)
+    toml.write_text(text.replace("forcerange = 20.0", "forcerange = -1.0"))
+    with pytest.raises(RobotError, match="forcerange"):
+        load_robot_dir(folder)

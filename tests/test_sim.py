@@ -106,17 +106,17 @@ def test_commands_are_clipped_to_limits(sim: Sim) -> None:
 
 def test_reset_restores_home_and_objects(sim: Sim) -> None:
     r = sim.robot
-    box0 = sim.body_position("box_red")
+    box0 = sim.body_position("box")
     sim.data.qvel[:] = 0.0
     sim.data.qpos[
-        sim.model.jnt_qposadr[mujoco.mj_name2id(sim.model, mujoco.mjtObj.mjOBJ_JOINT, "box_red")]
+        sim.model.jnt_qposadr[mujoco.mj_name2id(sim.model, mujoco.mjtObj.mjOBJ_JOINT, "box")]
     ] += 0.1
     sim.set_command(r.q_lower_rad)
     sim.step(50)
     sim.reset()
     assert np.allclose(sim.q_rad(), r.q_home_rad)
     assert np.allclose(sim.command(), r.q_home_rad)
-    assert np.allclose(sim.body_position("box_red"), box0)
+    assert np.allclose(sim.body_position("box"), box0)
     assert sim.time_s == 0.0
     q = r.q_home_rad.copy()
     q[1] += 0.2
@@ -132,21 +132,21 @@ def _awake(s: Sim, body: str) -> bool:
 
 
 def test_objects_rest_on_the_table_then_sleep(sim: Sim) -> None:
-    z0 = sim.body_position("can_blue")[2]
+    z0 = sim.body_position("can")[2]
     sim.step(20)
-    assert ("can_blue", "table") in sim.contacts() or ("table", "can_blue") in sim.contacts()
+    assert ("can", "table") in sim.contacts() or ("table", "can") in sim.contacts()
     sim.step(1000)
-    assert abs(sim.body_position("can_blue")[2] - z0) < 0.01  # it neither sinks nor flies
+    assert abs(sim.body_position("can")[2] - z0) < 0.01  # it neither sinks nor flies
     # at rest the objects sleep (no contacts computed); the actuated robot never does
-    assert not _awake(sim, "can_blue") and not sim.contacts()
+    assert not _awake(sim, "can") and not sim.contacts()
     assert _awake(sim, "left_hand_palm_link") and _awake(sim, "right_hand_palm_link")
 
 
 def test_objects_never_sleep_without_the_option() -> None:
     s = Sim(load_robot("g1_dex", SimConfig(sleep=False)))
     s.step(1000)
-    assert _awake(s, "can_blue")
-    assert any(set(c) == {"can_blue", "table"} for c in s.contacts())
+    assert _awake(s, "can")
+    assert any(set(c) == {"can", "table"} for c in s.contacts())
     s.close()
 
 
@@ -176,14 +176,14 @@ def _hand_object_contacts(s: Sim, side: str, obj: str) -> set[str]:
 def test_lowering_the_hand_touches_the_box(sim: Sim) -> None:
     r = sim.robot
     sim.step(1000)
-    assert not _hand_object_contacts(sim, "left", "box_red")  # clear of it at home
-    assert not _awake(sim, "box_red")  # asleep on the table: the hand must wake it
+    assert not _hand_object_contacts(sim, "left", "box")  # clear of it at home
+    assert not _awake(sim, "box")  # asleep on the table: the hand must wake it
     q = r.q_home_rad.copy()
     q[r.indices(["left_shoulder_pitch_joint"])] += 0.15  # lower the arm onto the box
     sim.set_command(q)
     sim.step(500)
-    assert _hand_object_contacts(sim, "left", "box_red") and _awake(sim, "box_red")
-    assert not _hand_object_contacts(sim, "right", "box_red")
+    assert _hand_object_contacts(sim, "left", "box") and _awake(sim, "box")
+    assert not _hand_object_contacts(sim, "right", "box")
 
 
 def _egl_works(s: Sim) -> bool:

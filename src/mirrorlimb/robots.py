@@ -127,7 +127,11 @@ class FrameDef:
 
 @dataclass(frozen=True)
 class ActuatorGroup:
-    """Position-actuator gains and joint properties for a set of joints."""
+    """Position-actuator gains and joint properties for a set of joints.
+
+    ``forcerange`` (N m, or N for prismatic joints) caps the actuator force symmetrically;
+    0 means the URDF effort limit (no cap if the URDF gives none).
+    """
 
     joints: tuple[str, ...]
     kp: float
@@ -135,6 +139,31 @@ class ActuatorGroup:
     armature: float
     frictionloss: float
     damping: float
+    forcerange: float = 0.0
+
+
+CONES = {"pyramidal": 0, "elliptic": 1}
+
+
+@dataclass(frozen=True)
+class PhysicsDef:
+    """Solver options: friction cone, impedance ratio and noslip iterations (MuJoCo names)."""
+
+    cone: str = "pyramidal"
+    impratio: float = 1.0
+    noslip_iterations: int = 0
+
+
+@dataclass(frozen=True)
+class ContactDef:
+    """Contact properties of every collision geom of the hands (the wrist frame's link and all
+    links below it), as MuJoCo geom attributes. None keeps MuJoCo's (or the URDF's) value."""
+
+    friction: F64 | None = None  # sliding, torsional, rolling
+    condim: int | None = None
+    solref: F64 | None = None  # timeconst s, dampratio
+    solimp: F64 | None = None  # dmin, dmax, width m, midpoint, power
+    margin: float | None = None  # m
 
 
 @dataclass(frozen=True)
@@ -173,6 +202,8 @@ class RobotDef:
     actuators: tuple[ActuatorGroup, ...]
     cameras: tuple[CameraDef, ...]
     v_max_rad_s: dict[str, float] = field(default_factory=dict)
+    physics: PhysicsDef = field(default_factory=PhysicsDef)
+    hand_contact: ContactDef = field(default_factory=ContactDef)
 
 
 def _vec(where: str, value: Any, n: int) -> F64:
@@ -204,7 +235,7 @@ _SUBTABLE_KEYS = {
     "frames": {"name", "parent", "pos_m", "rpy_rad"},
     "arms": {"name", "joints", "ee_frame", "rest_q_rad"},
     "hands": {"name", "kind", "joints", "wrist_frame", "tip_frames", "open_q_rad", "closed_q_rad"},
-    "actuators": {"joints", "kp", "kv", "armature", "frictionloss", "damping"},
+    "actuators": {"joints", "kp", "kv", "armature", "frictionloss", "damping", "forcerange"},
     "cameras": {"name", "body", "pos_m", "xyaxes", "fovy_deg"},
 }
 
@@ -218,6 +249,49 @@ def _table(where: str, value: Any, allowed: set[str]) -> dict[str, Any]:
     return value
 
 
+def _physics(where: str, raw: Any) -> PhysicsDef:
+    t = _table(where, raw, {"cone", "impratio", "noslip_iterations"})
+    cone = t.get("cone", "pyramidal")
+    if cone not in CONES:
+        raise RobotError(f"{where}.cone = {cone!r}: must be one of {sorted(CONES)}")
+    noslip = t.get("noslip_iterations", 0)
+    if isinstance(noslip, bool) or not isinstance(noslip, int) or not 0 <= noslip <= 1000:
+        raise RobotError(f"{where}.noslip_iterations = {noslip!r}: must be an integer 0..1000")
+    return PhysicsDef(
+        cone=str(cone),
+        impratio=_num(f"{where}.impratio", t.get("impratio", 1.0), lo=1.0),
+        noslip_iterations=noslip,
+    )
+
+
+def _contact(where: str, raw: Any) -> ContactDef:
+    t = _table(where, raw, {"friction", "condim", "solref", "solimp", "margin"})
+    friction = solref = solimp = None
+    if "friction" in t:
+        friction = _vec(f"{where}.friction", t["friction"], 3)
+        if np.any(friction < 0) or friction[0] <= 0:
+            raise RobotError(f"{where}.friction = {t['friction']!r}: sliding > 0, others >= 0")
+    condim = t.get("condim")
+    if condim is not None and (isinstance(condim, bool) or condim not in (1, 3, 4, 6)):
+        raise RobotError(f"{where}.condim = {condim!r}: must be 1, 3, 4 or 6")
+    if "solref" in t:
+        solref = _vec(f"{where}.solref", t["solref"], 2)
+        if not (solref[0] > 0 and solref[1] > 0):
+            raise RobotError(
+                f"{where}.solref = {t['solref']!r}: [timeconst_s, dampratio], both > 0"
+            )
+    if "solimp" in t:
+        solimp = _vec(f"{where}.solimp", t["solimp"], 5)
+        d0, d1, width, mid, power = solimp
+        if not (0 < d0 <= d1 < 1 and width > 0 and 0 < mid < 1 and power >= 1):
+            raise RobotError(
+                f"{where}.solimp = {t['solimp']!r}: need 0 < dmin <= dmax < 1, width > 0, "
+                "0 < midpoint < 1, power >= 1"
+            )
+    margin = _num(f"{where}.margin", t["margin"]) if "margin" in t else None
+    return ContactDef(friction, condim, solref, solimp, margin)
+
+
 def parse_robot_toml(name: str, folder: Path) -> RobotDef:
     """Parse and check ``folder/robot.toml`` (RobotError naming the bad key)."""
     path = folder / "robot.toml"
@@ -228,6 +302,7 @@ def parse_robot_toml(name: str, folder: Path) -> RobotDef:
     known = {
         "description", "urdf", "scene", "physics_dt_s", "base", "mesh_replace", "lock",
         "frames", "arms", "hands", "home_q_rad", "actuators", "cameras", "v_max_rad_s",
+        "physics", "hand_contact",
     }  # fmt: skip
     extra = sorted(set(raw) - known)
     if extra:
@@ -277,6 +352,7 @@ def parse_robot_toml(name: str, folder: Path) -> RobotDef:
                 armature=_num(f"{w} actuators.armature", g.get("armature", 0.0)),
                 frictionloss=_num(f"{w} actuators.frictionloss", g.get("frictionloss", 0.0)),
                 damping=_num(f"{w} actuators.damping", g.get("damping", 0.0)),
+                forcerange=_num(f"{w} actuators.forcerange", g.get("forcerange", 0.0)),
             )
             for g in raw.get("actuators", [])
         )
@@ -309,6 +385,8 @@ def parse_robot_toml(name: str, folder: Path) -> RobotDef:
             actuators=actuators,
             cameras=cameras,
             v_max_rad_s=_num_table(f"{w} v_max_rad_s", raw.get("v_max_rad_s", {})),
+            physics=_physics(f"{w} [physics]", raw.get("physics", {})),
+            hand_contact=_contact(f"{w} [hand_contact]", raw.get("hand_contact", {})),
         )
     except KeyError as exc:
         raise RobotError(f"{path}: missing key {exc}") from exc
@@ -644,6 +722,9 @@ class Robot:
         spec.modelname = self.name
         spec.option.timestep = d.physics_dt_s
         spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+        spec.option.cone = CONES[d.physics.cone]
+        spec.option.impratio = d.physics.impratio
+        spec.option.noslip_iterations = d.physics.noslip_iterations
         if self.sim_cfg.sleep:
             # resting objects drop out of collision and the solver until something touches
             # them (~35 % of a step with three objects on the table); actuated trees, the
@@ -693,11 +774,12 @@ class Robot:
             act.set_to_position(kp=g.kp, kv=g.kv)
             act.ctrlrange = [lo[i], hi[i]]
             act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
-            effort = self._info.effort.get(jname, 0.0)
+            effort = g.forcerange or self._info.effort.get(jname, 0.0)
             if effort > 0:
                 act.forcerange = [-effort, effort]
                 act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
 
+        self._set_hand_contact(spec)
         for fd in d.frames:
             body = spec.body(fd.parent)
             if body is None:
@@ -720,6 +802,37 @@ class Robot:
             body.add_camera(name=cam.name, pos=cam.pos_m, quat=_wxyz(R), fovy=cam.fovy_deg)
         self._add_scene(spec)
         return spec
+
+    def hand_links(self) -> set[str]:
+        """Links of the hands: each hand's wrist-frame link and every link below it."""
+        frames = {f.name: f.parent for f in self.definition.frames}
+        roots = {frames.get(h.wrist_frame, h.wrist_frame) for h in self.hands}
+        out: set[str] = set()
+        for link in set(self._info.link_parent) | set(self._info.link_parent.values()):
+            cur: str | None = link
+            while cur is not None:
+                if cur in roots:
+                    out.add(link)
+                    break
+                cur = self._info.link_parent.get(cur)
+        return out
+
+    def _set_hand_contact(self, spec: mujoco.MjSpec) -> None:
+        c = self.definition.hand_contact
+        links = self.hand_links()
+        for geom in spec.geoms:
+            if geom.group != GROUP_COLLISION or geom.parent.name not in links:
+                continue
+            if c.friction is not None:
+                geom.friction = c.friction
+            if c.condim is not None:
+                geom.condim = c.condim
+            if c.solref is not None:
+                geom.solref = c.solref
+            if c.solimp is not None:
+                geom.solimp = c.solimp
+            if c.margin is not None:
+                geom.margin = c.margin
 
     def _add_scene(self, spec: mujoco.MjSpec) -> None:
         import mujoco

@@ -15,17 +15,17 @@
       <geom name="table_leg_bl" type="box" size="0.02 0.02 0.33" pos="-0.22 0.37 0.33" material="table_wood"/>
       <geom name="table_leg_br" type="box" size="0.02 0.02 0.33" pos="-0.22 -0.37 0.33" material="table_wood"/>
     </body>
-    <body name="box_red" pos="0.5 0.0 0.725">
-      <freejoint name="box_red"/>
-      <geom name="box_red" type="box" size="0.02 0.02 0.025" mass="0.08" rgba="0.85 0.2 0.2 1" friction="1.2 0.01 0.001" condim="4"/>
+    <body name="can" pos="0.5 -0.15 0.75">
+      <freejoint name="can"/>
+      <geom name="can" type="cylinder" size="0.03 0.05" mass="0.15" rgba="0.2 0.35 0.85 1" friction="1.2 0.01 0.001" condim="4" solref="0.005 1" solimp="0.95 0.99 0.001 0.5 2"/>
     </body>
-    <body name="box_green" pos="0.55 0.2 0.725">
-      <freejoint name="box_green"/>
-      <geom name="box_green" type="box" size="0.02 0.03 0.025" mass="0.08" rgba="0.2 0.7 0.3 1" friction="1.2 0.01 0.001" condim="4"/>
+    <body name="box" pos="0.5 0.15 0.735">
+      <freejoint name="box"/>
+      <geom name="box" type="box" size="0.025 0.025 0.035" mass="0.12" rgba="0.85 0.2 0.2 1" friction="1.2 0.01 0.001" condim="4" solref="0.005 1" solimp="0.95 0.99 0.001 0.5 2"/>
     </body>
-    <body name="can_blue" pos="0.55 -0.2 0.74">
-      <freejoint name="can_blue"/>
-      <geom name="can_blue" type="cylinder" size="0.025 0.04" mass="0.15" rgba="0.2 0.35 0.85 1" friction="1.2 0.01 0.001" condim="4"/>
+    <body name="plate" pos="0.62 0.0 0.706">
+      <freejoint name="plate"/>
+      <geom name="plate" type="cylinder" size="0.08 0.006" mass="0.3" rgba="0.9 0.9 0.88 1" friction="1.2 0.01 0.001" condim="4" solref="0.005 1" solimp="0.95 0.99 0.001 0.5 2"/>
     </body>
   </worldbody>
 </mujoco>
