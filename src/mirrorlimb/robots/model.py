@@ -196,6 +196,30 @@ class Robot:
         self.mesh_stats: dict[str, int] = {}
         self.mj_compile_s = 0.0
 
+    def hand_links(self) -> set[str]:
+        """Links of the hands: each hand's wrist-frame link and every link below it."""
+        frames = {f.name: f.parent for f in self.definition.frames}
+        roots = {frames.get(h.wrist_frame, h.wrist_frame) for h in self.hands}
+        return self._links_below(roots)
+
+    def arm_links(self) -> set[str]:
+        """Links on an arm: the child link of each arm's first joint and everything below it."""
+        return self._links_below(
+            {self.urdf_info.child[a.joint_names[0]] for a in self.arms if a.joint_names}
+        )
+
+    def _links_below(self, roots: set[str]) -> set[str]:
+        info = self.urdf_info
+        out: set[str] = set()
+        for link in set(info.link_parent) | set(info.link_parent.values()):
+            cur: str | None = link
+            while cur is not None:
+                if cur in roots:
+                    out.add(link)
+                    break
+                cur = info.link_parent.get(cur)
+        return out
+
     # -- lookups -------------------------------------------------------------------------
 
     def _check_names(self, where: str, names: Sequence[str]) -> list[int]:

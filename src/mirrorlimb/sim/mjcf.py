@@ -19,6 +19,7 @@ import numpy as np
 
 from mirrorlimb.errors import RobotError
 from mirrorlimb.geometry import F64, matrix_from_rpy, xyzw_from_matrix
+from mirrorlimb.robots.definition import CONES
 from mirrorlimb.robots.model import Robot, lock_in_urdf
 
 # Collision classes (contype bit of each class; conaffinity = the classes it touches).
@@ -28,20 +29,6 @@ COL_TORSO = 4  # robot geoms that are not on an arm (pelvis, torso, legs, panda 
 COL_ARM = 8  # arm and hand geoms
 GROUP_VISUAL = 2
 GROUP_COLLISION = 3
-
-
-def _arm_links(robot: Robot) -> set[str]:
-    """Links on an arm: the child link of each arm's first joint and everything below it."""
-    roots = {robot.urdf_info.child[a.joint_names[0]] for a in robot.arms if a.joint_names}
-    out: set[str] = set()
-    for link in set(robot.urdf_info.link_parent) | set(robot.urdf_info.link_parent.values()):
-        cur: str | None = link
-        while cur is not None:
-            if cur in roots:
-                out.add(link)
-                break
-            cur = robot.urdf_info.link_parent.get(cur)
-    return out
 
 
 def mujoco_urdf(robot: Robot) -> str:
@@ -87,6 +74,9 @@ def build_mjspec(robot: Robot) -> mujoco.MjSpec:
     spec.modelname = robot.name
     spec.option.timestep = d.physics_dt_s
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    spec.option.cone = CONES[d.physics.cone]
+    spec.option.impratio = d.physics.impratio
+    spec.option.noslip_iterations = d.physics.noslip_iterations
     if robot.sim_cfg.sleep:
         # resting objects drop out of collision and the solver until something touches
         # them (~35 % of a step with three objects on the table); actuated trees, the
@@ -97,7 +87,7 @@ def build_mjspec(robot: Robot) -> mujoco.MjSpec:
     root_body.pos = d.base_pos_m
     root_body.quat = _wxyz(matrix_from_rpy(d.base_rpy_rad))
 
-    arm_links = _arm_links(robot)
+    arm_links = robot.arm_links()
     self_col = robot.sim_cfg.arm_self_collision
     arm_aff = COL_STATIC | COL_OBJECT | ((COL_ARM | COL_TORSO) if self_col else 0)
     torso_aff = COL_OBJECT | (COL_ARM if self_col else 0)
@@ -136,11 +126,12 @@ def build_mjspec(robot: Robot) -> mujoco.MjSpec:
         act.set_to_position(kp=g.kp, kv=g.kv)
         act.ctrlrange = [lo[i], hi[i]]
         act.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
-        effort = robot.urdf_info.effort.get(jname, 0.0)
+        effort = g.forcerange or robot.urdf_info.effort.get(jname, 0.0)
         if effort > 0:
             act.forcerange = [-effort, effort]
             act.forcelimited = mujoco.mjtLimited.mjLIMITED_TRUE
 
+    _set_hand_contact(robot, spec)
     for fd in d.frames:
         body = spec.body(fd.parent)
         if body is None:
@@ -163,6 +154,25 @@ def build_mjspec(robot: Robot) -> mujoco.MjSpec:
         body.add_camera(name=cam.name, pos=cam.pos_m, quat=_wxyz(R), fovy=cam.fovy_deg)
     _add_scene(robot, spec)
     return spec
+
+
+def _set_hand_contact(robot: Robot, spec: mujoco.MjSpec) -> None:
+    """The robot.toml ``[hand_contact]`` properties on every collision geom of the hands."""
+    c = robot.definition.hand_contact
+    links = robot.hand_links()
+    for geom in spec.geoms:
+        if geom.group != GROUP_COLLISION or geom.parent.name not in links:
+            continue
+        if c.friction is not None:
+            geom.friction = c.friction
+        if c.condim is not None:
+            geom.condim = c.condim
+        if c.solref is not None:
+            geom.solref = c.solref
+        if c.solimp is not None:
+            geom.solimp = c.solimp
+        if c.margin is not None:
+            geom.margin = c.margin
 
 
 def _add_scene(robot: Robot, spec: mujoco.MjSpec) -> None:
