@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import shutil
 from pathlib import Path
 
@@ -122,10 +123,9 @@ def test_locking_a_joint_at_a_nonzero_angle_keeps_fk_consistent(tmp_path: Path) 
     shutil.copytree(robots.robot_defs_dir() / "panda", folder)
     text = (folder / "robot.toml").read_text()
     text = text.replace('"panda_joint6", "panda_joint7"]', '"panda_joint6"]', 1)
-    text = text.replace(
-        "rest_q_rad = [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]",
-        "rest_q_rad = [0.0, -0.785, 0.0, -2.356, 0.0, 1.571]",
-    )
+    # drop joint 7's rest value, whatever the home is
+    text, n_rest = re.subn(r"(rest_q_rad = \[[^\]]*), [^,\]]+\]", r"\1]", text, count=1)
+    assert n_rest == 1
     text = text.replace(
         'joints = ["panda_joint5", "panda_joint6", "panda_joint7"]',
         'joints = ["panda_joint5", "panda_joint6"]',

@@ -10,10 +10,11 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from mirrorlimb.config import SimConfig
+from mirrorlimb.config import IkConfig, SimConfig
 from mirrorlimb.errors import RobotError
+from mirrorlimb.ik import ArmIK, ArmTarget
 from mirrorlimb.robots import Robot, load_robot
-from mirrorlimb.rotations import matrix_from_xyzw
+from mirrorlimb.rotations import matrix_from_xyzw, xyzw_from_rotvec
 from mirrorlimb.sim import Sim
 from support import require
 
@@ -178,8 +179,18 @@ def test_lowering_the_hand_touches_the_box(sim: Sim) -> None:
     sim.step(1000)
     assert not _hand_object_contacts(sim, "left", "box_red")  # clear of it at home
     assert not _awake(sim, "box_red")  # asleep on the table: the hand must wake it
+    # lower the hand onto the box, fingers pitched down (the box sits 25 cm below the home
+    # wrist height): the wrist target walked there from home, as the operator would move it
+    ik = ArmIK(r.pin_model, r.arms, IkConfig())
     q = r.q_home_rad.copy()
-    q[r.indices(["left_shoulder_pitch_joint"])] += 0.15  # lower the arm onto the box
+    p_home, _ = ik.fk(q, "left")
+    p_goal, pitch_rad = np.array([0.30, 0.22, 0.82]), 0.9
+    for k in range(1, 41):
+        s = k / 40
+        down = xyzw_from_rotvec(np.array([0.0, s * pitch_rad, 0.0]))
+        res = ik.solve(q, {"left": ArmTarget(p_home + s * (p_goal - p_home), down)})
+        q = res.q_rad
+    assert res.arms["left"].converged
     sim.set_command(q)
     sim.step(500)
     assert _hand_object_contacts(sim, "left", "box_red") and _awake(sim, "box_red")

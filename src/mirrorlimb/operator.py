@@ -103,7 +103,8 @@ def _ramp(t: float, t0: float, t1: float) -> float:
 # Waypoints of the demo task for one wrist, robot-frame displacements from the engage point (m)
 # with the hand closure at each: (time s, delta, closure). The whole path is inside the G1
 # arms' reach at the home wrist orientation (tests/test_operator.py: the IK converges on every
-# tick of it, either arm); the arm is short: 5 cm below home it reaches only 2 cm forward.
+# tick of it, either arm). It was sized for the old G1 home (6 cm of reach forward and down);
+# from the current one the wrist walks >= 18 cm along every axis (docs/robots.md).
 _TASK: tuple[tuple[float, tuple[float, float, float], float], ...] = (
     (0.0, (0.0, 0.0, 0.0), 0.0),
     (2.0, (0.02, 0.0, -0.03), 0.0),  # reach
