@@ -84,10 +84,16 @@ G1_CAN = (0.10, 0.045, -0.01)
 G1_BOX = (0.10, 0.04, -0.01)
 G1_APPROACH = (0.0, -0.07, 0.0)
 G1_CARRY = (0.0, -1.0, 0.0)  # outwards, away from the other hand
+G1_BOX_LEFT = (0.10, -0.04, -0.01)
+G1_APPROACH_LEFT = (0.0, 0.07, 0.0)
+G1_CARRY_LEFT = (0.0, 1.0, 0.0)
 CASES = [
-    GraspCase("g1_dex", "right", "can", "synergy", G1_CAN, G1_APPROACH, G1_CARRY, "hand"),
-    GraspCase("g1_dex", "right", "can", "retarget", G1_CAN, G1_APPROACH, G1_CARRY, "hand"),
-    GraspCase("g1_dex", "right", "box", "synergy", G1_BOX, G1_APPROACH, G1_CARRY, "hand"),
+    GraspCase("g1_dex", "right", "can", "synergy", G1_CAN, G1_APPROACH, G1_CARRY, "scene"),
+    GraspCase("g1_dex", "right", "can", "retarget", G1_CAN, G1_APPROACH, G1_CARRY, "scene"),
+    # the box stands on the left: the left hand, mirrored
+    GraspCase(
+        "g1_dex", "left", "box", "synergy", G1_BOX_LEFT, G1_APPROACH_LEFT, G1_CARRY_LEFT, "scene"
+    ),
     GraspCase("panda", "right", "can", "gripper", (0, 0, 0.025), (0, 0, -0.1), (0, 1, 0), "scene"),
     GraspCase("panda", "right", "box", "gripper", (0, 0, 0.01), (0, 0, -0.1), (0, -1, 0), "scene"),
 ]

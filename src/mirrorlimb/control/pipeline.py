@@ -24,7 +24,6 @@ long the stages took (reported, never used to decide anything).
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from collections import deque
@@ -148,9 +147,7 @@ class Pipeline:
         self.stale_ns = int(cfg.control.stale_timeout_ms * 1e6)
         self.ik = ArmIK(robot.pin_model, robot.arms, cfg.ik)
         # operator motion -> robot motion: the config's, or (0) the robot definition's
-        scale = cfg.teleop.motion_scale or robot.definition.motion_scale
-        self.motion_scale = scale
-        teleop_cfg = dataclasses.replace(cfg.teleop, motion_scale=scale)
+        self.motion_scale = cfg.teleop.motion_scale or robot.definition.motion_scale
         n = len(robot.joint_names)
         self.q_cmd = robot.q_home_rad.copy()
         self.q_des = robot.q_home_rad.copy()
@@ -168,7 +165,7 @@ class Pipeline:
             self.arms[spec.name] = _Arm(
                 spec.name,
                 idx,
-                ArmTeleop(teleop_cfg, spec.name, home_pos, self.rate_hz),
+                ArmTeleop(cfg.teleop, spec.name, home_pos, self.rate_hz, self.motion_scale),
                 ArmGate(cfg.gate, N_ARM_THETA, len(idx), self.stale_ns),
             )
         self.hands: dict[str, _Hand] = {}

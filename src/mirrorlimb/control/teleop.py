@@ -156,14 +156,27 @@ class ArmTeleop:
     """Operator intent for one arm (``side`` "left" or "right").
 
     ``home_pos_m`` is the wrist's home position, the centre of the workspace box.
+    ``motion_scale``: robot wrist metres per operator metre (rotations stay 1:1). Engaging
+    anchors the input to the robot's current wrist, so releasing and re-engaging (clutching)
+    moves the anchor, never the robot.
     """
 
-    def __init__(self, cfg: TeleopConfig, side: str, home_pos_m: F64, rate_hz: float) -> None:
+    def __init__(
+        self,
+        cfg: TeleopConfig,
+        side: str,
+        home_pos_m: F64,
+        rate_hz: float,
+        motion_scale: float | None = None,
+    ) -> None:
         if side not in ("left", "right"):
             raise ValueError(f"side {side!r} must be 'left' or 'right'")
         self.cfg = cfg
         self.side = side
         self.mode = cfg.mode_left if side == "left" else cfg.mode_right
+        # robot metres per operator metre: given (the robot's default), else the config's (0 in
+        # the config means "the robot's", which the pipeline resolves; alone it is 1:1)
+        self.motion_scale = float(motion_scale or cfg.motion_scale or 1.0)
         self._dt_s = 1.0 / rate_hz
         self._home = np.asarray(home_pos_m, dtype=np.float64).copy()
         self._lo = self._home - cfg.workspace_half_extent_m
@@ -263,7 +276,7 @@ class ArmTeleop:
 
     def _follow(self, in_pos: F64, in_quat: F64) -> None:
         it = self.intent
-        scale = self.cfg.motion_scale
+        scale = self.motion_scale
         ip = in_pos.tolist()
         ai = self._anchor_in_pos.tolist()
         ar = self._anchor_robot_pos.tolist()

@@ -11,11 +11,16 @@ judged from object poses, and the ranges each episode's scene layout is drawn fr
     lift_m = 0.05           # "lifted": this far above where it rested at the start
     place_radius_m = 0.06   # "placed": centre within this distance of the target's (xy) ...
     place_height_m = 0.08   # ... at most this far above the target's centre, and at rest
+    table = { top_z_m = 0.80, x_m = [0.20, 0.60], y_m = [-0.40, 0.40] }
+    # where a held object's centre sits in each arm's end-effector frame (the reach check)
+    grasp_point_ee_m = { right = [0.08, 0.06, 0.0] }
     [task.layout.can]       # per object: ranges (robot/world frame) its pose is drawn from
-    x_m = [0.30, 0.36]
-    y_m = [-0.26, -0.20]
-    z_m = 0.79              # resting height of the object's centre
+    x_m = [0.24, 0.32]
+    y_m = [-0.24, -0.16]
+    z_m = 0.85              # resting height of the object's centre
     yaw_rad = [-0.5, 0.5]
+    grasp_height_m = 0.05   # grasp point above the table top (default: z_m - table top)
+    side = "right"          # the arm that handles it (default: the task's arm)
 
 :func:`sample_layout` draws a layout from a seed: uniform in each range, redrawn while two
 objects are closer than ``min_separation_m`` (bounded; a layout that cannot be drawn is an
@@ -38,14 +43,31 @@ _MAX_DRAWS = 200
 
 
 @dataclass(frozen=True)
+class Table:
+    """The table top objects stand on: its height and x / y extent, m (world)."""
+
+    top_z_m: float
+    x_m: tuple[float, float]
+    y_m: tuple[float, float]
+
+    def __post_init__(self) -> None:
+        if not (self.x_m[0] < self.x_m[1] and self.y_m[0] < self.y_m[1]):
+            raise RobotError(f"table extent x {self.x_m}, y {self.y_m}: need low < high")
+
+
+@dataclass(frozen=True)
 class ObjectRange:
-    """Where one object may be placed: x, y and yaw intervals, fixed resting height."""
+    """Where one object may be placed: x, y and yaw intervals and its resting centre height
+    (m, rad, world); which arm handles it and where, above the table top, it is grasped (or,
+    for a place target, where the held object's centre is when it stands on it)."""
 
     name: str
     x_m: tuple[float, float]
     y_m: tuple[float, float]
     z_m: float
-    yaw_rad: tuple[float, float] = (0.0, 0.0)
+    yaw_rad: tuple[float, float]
+    side: str
+    grasp_height_m: float
 
     def corners(self) -> list[tuple[float, float]]:
         """The four (x, y) corners of the range (what the reachability check tests)."""
@@ -66,7 +88,16 @@ class TaskDef:
     rest_speed_m_s: float
     rest_s: float
     min_separation_m: float
+    table: Table
+    grasp_point_ee_m: dict[str, tuple[float, float, float]]
     layout: tuple[ObjectRange, ...]
+
+    def range(self, name: str) -> ObjectRange:
+        """The layout range of object ``name``."""
+        for r in self.layout:
+            if r.name == name:
+                return r
+        raise RobotError(f"task layout has no object {name!r}")
 
 
 Layout = dict[str, tuple[F64, F64]]  # name -> (position m (3,), quat_xyzw (4,))
@@ -129,9 +160,19 @@ def _pos(where: str, value: Any, default: float) -> float:
 
 _TASK_KEYS = {
     "text", "object", "target", "arm", "lift_m", "place_radius_m", "place_height_m",
-    "rest_speed_m_s", "rest_s", "min_separation_m", "layout",
+    "rest_speed_m_s", "rest_s", "min_separation_m", "layout", "table", "grasp_point_ee_m",
 }  # fmt: skip
-_RANGE_KEYS = {"x_m", "y_m", "z_m", "yaw_rad"}
+_RANGE_KEYS = {"x_m", "y_m", "z_m", "yaw_rad", "side", "grasp_height_m"}
+
+
+def _vec3(where: str, value: Any) -> tuple[float, float, float]:
+    if (
+        not isinstance(value, list)
+        or len(value) != 3
+        or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in value)
+    ):
+        raise RobotError(f"{where}: must be [x, y, z] (m)")
+    return float(value[0]), float(value[1]), float(value[2])
 
 
 def parse_task(where: str, raw: Mapping[str, Any], arms: set[str]) -> TaskDef:
@@ -144,6 +185,20 @@ def parse_task(where: str, raw: Mapping[str, Any], arms: set[str]) -> TaskDef:
             raise RobotError(f"{where}: {key} must be a non-empty string")
     if raw["arm"] not in arms:
         raise RobotError(f"{where}: arm {raw['arm']!r} is not one of the robot's {sorted(arms)}")
+    t = raw.get("table")
+    if not isinstance(t, dict) or set(t) != {"top_z_m", "x_m", "y_m"}:
+        raise RobotError(
+            f"{where}: table must be {{ top_z_m = .., x_m = [lo, hi], y_m = [lo, hi] }}"
+        )
+    table = Table(
+        _pos(f"{where}.table.top_z_m", t["top_z_m"], 0.0),
+        _interval(f"{where}.table.x_m", t["x_m"]),
+        _interval(f"{where}.table.y_m", t["y_m"]),
+    )
+    gp = raw.get("grasp_point_ee_m", {})
+    if not isinstance(gp, dict) or not set(gp) <= arms:
+        raise RobotError(f"{where}: grasp_point_ee_m must map arms {sorted(arms)} to [x, y, z]")
+    grasp_points = {str(k): _vec3(f"{where}.grasp_point_ee_m.{k}", v) for k, v in gp.items()}
     layout_raw = raw.get("layout", {})
     if not isinstance(layout_raw, dict):
         raise RobotError(f"{where}: layout must be a table of object tables")
@@ -153,15 +208,27 @@ def parse_task(where: str, raw: Mapping[str, Any], arms: set[str]) -> TaskDef:
         if not isinstance(r, dict):
             raise RobotError(f"{w}: must be a table")
         bad = sorted(set(r) - _RANGE_KEYS)
-        if bad or "z_m" not in r:
-            raise RobotError(f"{w}: keys {sorted(r)}; needs x_m, y_m, z_m (yaw_rad optional)")
+        if bad:
+            raise RobotError(f"{w}: unknown keys {bad}; valid: {sorted(_RANGE_KEYS)}")
+        if "z_m" not in r or "x_m" not in r or "y_m" not in r:
+            raise RobotError(
+                f"{w}: needs x_m, y_m and z_m (yaw_rad, side, grasp_height_m optional)"
+            )
+        side = str(r.get("side", raw["arm"]))
+        if side not in grasp_points:
+            raise RobotError(f"{w}: side {side!r} has no grasp_point_ee_m")
+        z = _pos(f"{w}.z_m", r.get("z_m"), 0.0)
         layout.append(
             ObjectRange(
                 name=str(name),
                 x_m=_interval(f"{w}.x_m", r.get("x_m")),
                 y_m=_interval(f"{w}.y_m", r.get("y_m")),
-                z_m=_pos(f"{w}.z_m", r.get("z_m"), 0.0),
+                z_m=z,
                 yaw_rad=_interval(f"{w}.yaw_rad", r.get("yaw_rad", 0.0)),
+                side=side,
+                grasp_height_m=_pos(
+                    f"{w}.grasp_height_m", r.get("grasp_height_m"), z - table.top_z_m
+                ),
             )
         )
     names = {r.name for r in layout}
@@ -181,5 +248,7 @@ def parse_task(where: str, raw: Mapping[str, Any], arms: set[str]) -> TaskDef:
         rest_speed_m_s=_pos(f"{where}.rest_speed_m_s", raw.get("rest_speed_m_s"), 0.03),
         rest_s=_pos(f"{where}.rest_s", raw.get("rest_s"), 0.5),
         min_separation_m=_pos(f"{where}.min_separation_m", raw.get("min_separation_m"), 0.12),
+        table=table,
+        grasp_point_ee_m=grasp_points,
         layout=tuple(layout),
     )
