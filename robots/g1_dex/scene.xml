@@ -23,7 +23,7 @@
       <freejoint name="box"/>
       <geom name="box" type="box" size="0.025 0.025 0.035" mass="0.12" rgba="0.85 0.2 0.2 1" friction="1.2 0.01 0.001" condim="4" solref="0.005 1" solimp="0.95 0.99 0.001 0.5 2"/>
     </body>
-    <body name="plate" pos="0.28 -0.04 0.806">
+    <body name="plate" pos="0.28 -0.06 0.806">
       <freejoint name="plate"/>
       <geom name="plate" type="cylinder" size="0.08 0.006" mass="0.3" rgba="0.9 0.9 0.88 1" friction="1.2 0.01 0.001" condim="4" solref="0.005 1" solimp="0.95 0.99 0.001 0.5 2"/>
     </body>

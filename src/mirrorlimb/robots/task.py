@@ -12,14 +12,18 @@ judged from object poses, and the ranges each episode's scene layout is drawn fr
     place_radius_m = 0.06   # "placed": centre within this distance of the target's (xy) ...
     place_height_m = 0.08   # ... at most this far above the target's centre, and at rest
     table = { top_z_m = 0.80, x_m = [0.20, 0.60], y_m = [-0.40, 0.40] }
-    # where a held object's centre sits in each arm's end-effector frame (the reach check)
-    grasp_point_ee_m = { right = [0.08, 0.06, 0.0] }
+    # the grasp point (where a held object's grasp point sits) in each end-effector frame,
+    # and where the hand comes from: the pre-grasp's offset from the grasp, same frame
+    grasp_point_ee_m = { right = [0.10, 0.045, -0.01] }
+    approach_ee_m = { right = [0.0, -0.07, 0.0] }
     [task.layout.can]       # per object: ranges (robot/world frame) its pose is drawn from
     x_m = [0.24, 0.32]
     y_m = [-0.24, -0.16]
     z_m = 0.85              # resting height of the object's centre
     yaw_rad = [-0.5, 0.5]
-    grasp_height_m = 0.05   # grasp point above the table top (default: z_m - table top)
+    grasp_height_m = 0.05   # the object's grasp point above the table top (default: its
+                            # centre, z_m - table top); for a place target: where the held
+                            # object's grasp point is when it stands on it
     side = "right"          # the arm that handles it (default: the task's arm)
 
 :func:`sample_layout` draws a layout from a seed: uniform in each range, redrawn while two
@@ -90,6 +94,7 @@ class TaskDef:
     min_separation_m: float
     table: Table
     grasp_point_ee_m: dict[str, tuple[float, float, float]]
+    approach_ee_m: dict[str, tuple[float, float, float]]
     layout: tuple[ObjectRange, ...]
 
     def range(self, name: str) -> ObjectRange:
@@ -161,6 +166,7 @@ def _pos(where: str, value: Any, default: float) -> float:
 _TASK_KEYS = {
     "text", "object", "target", "arm", "lift_m", "place_radius_m", "place_height_m",
     "rest_speed_m_s", "rest_s", "min_separation_m", "layout", "table", "grasp_point_ee_m",
+    "approach_ee_m",
 }  # fmt: skip
 _RANGE_KEYS = {"x_m", "y_m", "z_m", "yaw_rad", "side", "grasp_height_m"}
 
@@ -199,6 +205,10 @@ def parse_task(where: str, raw: Mapping[str, Any], arms: set[str]) -> TaskDef:
     if not isinstance(gp, dict) or not set(gp) <= arms:
         raise RobotError(f"{where}: grasp_point_ee_m must map arms {sorted(arms)} to [x, y, z]")
     grasp_points = {str(k): _vec3(f"{where}.grasp_point_ee_m.{k}", v) for k, v in gp.items()}
+    ap = raw.get("approach_ee_m", {})
+    if not isinstance(ap, dict) or not set(ap) <= set(grasp_points):
+        raise RobotError(f"{where}: approach_ee_m must map arms with a grasp point to [x, y, z]")
+    approaches = {str(k): _vec3(f"{where}.approach_ee_m.{k}", v) for k, v in ap.items()}
     layout_raw = raw.get("layout", {})
     if not isinstance(layout_raw, dict):
         raise RobotError(f"{where}: layout must be a table of object tables")
@@ -250,5 +260,6 @@ def parse_task(where: str, raw: Mapping[str, Any], arms: set[str]) -> TaskDef:
         min_separation_m=_pos(f"{where}.min_separation_m", raw.get("min_separation_m"), 0.12),
         table=table,
         grasp_point_ee_m=grasp_points,
+        approach_ee_m=approaches,
         layout=tuple(layout),
     )
