@@ -166,6 +166,12 @@ class TeleopConfig:
         hi=10000.0,
         doc="left thumbstick press held this long discards the episode",
     )
+    reset_hold_ms: float = _f(
+        1000.0,
+        lo=100.0,
+        hi=10000.0,
+        doc="right A + B held this long (arm released) resets the robot and the scene",
+    )
     gesture_pinch_m: float = _f(
         0.025, lo=0.005, hi=0.1, doc="thumb-little tip distance that counts as the engage pinch"
     )

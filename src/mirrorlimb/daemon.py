@@ -43,7 +43,7 @@ from mirrorlimb.config import Config
 from mirrorlimb.control.pipeline import STAGES, Pipeline, TickInfo
 from mirrorlimb.control.teleop import Event
 from mirrorlimb.episodes.writer import Recorder
-from mirrorlimb.errors import ConfigError, MirrorlimbError
+from mirrorlimb.errors import ConfigError, MirrorlimbError, StateError
 from mirrorlimb.inputs.hub import InputHub
 from mirrorlimb.logs import RateLimitedLog
 from mirrorlimb.robots import Robot, load_robot
@@ -302,6 +302,7 @@ class Daemon:
             status=self.status,
             on_record=self._api_record,
             on_engage=self._api_engage,
+            on_reset=self._api_reset,
         )
         self.web.pacer = self.control.pacer
         await self.web.start()
@@ -421,6 +422,13 @@ class Daemon:
 
     def _on_event_threadsafe(self, event: Event) -> None:
         """Operator events come from the control thread; file work happens off it."""
+        if event is Event.SCENE_RESET:  # queued for the next tick (a deque: no lock needed)
+            try:
+                seed = self.pipeline.request_reset()
+                log.info("scene reset from the controller chord: seed %d", seed)
+            except StateError as exc:
+                log.warning("%s", exc)
+            return
         loop = self._loop
         if loop is None:
             return
@@ -496,6 +504,13 @@ class Daemon:
     async def _api_record(self, action: str) -> dict[str, Any]:
         return await asyncio.to_thread(self._record_action, action)
 
+    def _api_reset(self, seed: int | None) -> dict[str, Any]:
+        """``POST /api/reset``: robot home, scene laid out from ``seed`` (default: the next);
+        StateError (409) while an arm is engaged."""
+        p = self.pipeline
+        seed = p.request_reset(seed)
+        return {"ok": True, "seed": seed, "task": p.task_def.text if p.task_def else None}
+
     def _api_engage(self, arm: str, engaged: bool) -> dict[str, Any]:
         if arm not in self.pipeline.arms:
             raise ValueError(f"arm {arm!r}: this robot's arms are {sorted(self.pipeline.arms)}")
@@ -525,11 +540,19 @@ class Daemon:
             }
         q = sim.q_rad()
         names = self.robot.joint_names
+        engaged = p.engaged()
         return {
             "wrists": wrists,
+            "arms": {
+                side: {"engaged": engaged[side], "reachable": p.arm_reachable(side)}
+                for side in p.arms
+            },
             "hands": {side: {"closure": round(p.hand_closure(side), 3)} for side in p.hands},
             "joints": {n: round(float(v), 5) for n, v in zip(names, q, strict=True)},
-            "engaged": p.engaged(),
+            "objects": p.object_state(),
+            "task": None if p.task is None else p.task.progress(),
+            "engaged": engaged,
+            "motion_scale": p.motion_scale,
             "sim_time_s": round(sim.time_s, 3),
         }
 

@@ -30,3 +30,8 @@ class RobotError(MirrorlimbError):
 
 class RecordingError(MirrorlimbError):
     """An episode cannot be written or read."""
+
+
+class StateError(MirrorlimbError):
+    """An action the daemon refuses in its current state (e.g. a scene reset while an arm is
+    engaged); the HTTP API answers 409 with the message."""

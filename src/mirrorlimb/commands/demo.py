@@ -1,10 +1,12 @@
 """``mirrorlimb demo``: the whole pipeline with a synthetic operator, no headset needed.
 
 Starts the real daemon on loopback (HTTPS + Socket.IO, UDP, control loop, recorder), records
-one episode from its first tick, and runs the synthetic operator, in a process of its own,
-against it over the real protocols: a reach, grasp, lift and place with the controller
-(Socket.IO over TLS), then the same with hand tracking (authenticated UDP hand packets, engaged
-through the HTTP API). Prints a summary and exits 0.
+from its first tick, and runs the synthetic operator, in a process of its own, against it over
+the real protocols: it looks at the scene (``/api/status``) and does the robot's task (pick the
+can, put it on the plate) with the controller (Socket.IO over TLS); then, with a dexterous
+hand, it stops that episode, resets the scene, starts another and does the task with hand
+tracking (authenticated UDP hand packets, engaged through the HTTP API). Prints each episode's
+outcome as recorded in it (judged from the simulated objects) and exits 0.
 """
 
 from __future__ import annotations
@@ -30,8 +32,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 async def run_demo(cfg: config.Config, *, hands: bool = True) -> dict[str, Any]:
-    """Run the demo; returns the summary (what ``mirrorlimb demo`` prints)."""
+    """Run the demo; returns the summary (what ``mirrorlimb demo`` prints). Each episode's
+    outcome is the one recorded in it, judged from the simulated object poses."""
     from mirrorlimb.daemon import Daemon
+    from mirrorlimb.episodes.reader import read_metadata, read_outcome
     from mirrorlimb.episodes.summary import summarize
 
     banner = io.StringIO()
@@ -45,8 +49,22 @@ async def run_demo(cfg: config.Config, *, hands: bool = True) -> dict[str, Any]:
         status = daemon.status()
     finally:
         await daemon.shutdown()
-    episode = daemon.last_episode
-    summary: dict[str, Any] = {
+    episodes = []
+    for phase, path in zip(report.phases, daemon.episodes, strict=False):
+        info = summarize(path)
+        meta = read_metadata(path)
+        episodes.append(
+            {
+                "phase": phase,
+                "file": str(path),
+                "task": meta.get("task"),
+                "outcome": read_outcome(path),
+                "duration_s": info.get("duration_s"),
+                "messages": info.get("messages"),
+                "latency_ms": info.get("latency_ms", {}),
+            }
+        )
+    return {
         "robot": daemon.robot.name,
         "operator": {
             "phases": report.phases,
@@ -58,16 +76,8 @@ async def run_demo(cfg: config.Config, *, hands: bool = True) -> dict[str, Any]:
         "gate": {
             side: {k: v for k, v in counts.items() if v} for side, counts in status["gate"].items()
         },
-        "episode": str(episode) if episode is not None else None,
+        "episodes": episodes,
     }
-    if episode is not None:
-        info = summarize(episode)
-        summary["recording"] = {
-            "duration_s": info.get("duration_s"),
-            "messages": info.get("messages"),
-            "latency_ms": info.get("latency_ms", {}),
-        }
-    return summary
 
 
 async def _run_operator(
@@ -77,7 +87,7 @@ async def _run_operator(
     daemon's process its Python would compete with the control thread for the interpreter lock
     and show up in the demo's tick and latency figures. It engages through ``POST /api/engage``.
     """
-    from mirrorlimb.synthetic.operator import TASK_DURATION_S, demo_operator_process
+    from mirrorlimb.synthetic.operator import demo_operator_process
 
     ctx = multiprocessing.get_context("spawn")  # no fork of a process with running threads
     recv, send = ctx.Pipe(duplex=False)
@@ -89,8 +99,8 @@ async def _run_operator(
     )
     proc.start()
     send.close()
-    # both phases, the interpreter's start-up and a wide margin
-    await asyncio.to_thread(proc.join, 60.0 + 4 * TASK_DURATION_S)
+    # both phases (about 15 s each), the interpreter's start-up and a wide margin
+    await asyncio.to_thread(proc.join, 180.0)
     if proc.is_alive():
         proc.terminate()
         await asyncio.to_thread(proc.join, 5.0)
@@ -121,13 +131,18 @@ def _print_summary(s: dict[str, Any]) -> None:
     for side, counts in s["gate"].items():
         if counts:
             print(f"  gate {side}: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
-    rec = s.get("recording")
-    if rec:
-        lat = rec.get("latency_ms", {}).get("metrics.input_to_command_ms")
+    for ep in s["episodes"]:
+        out = ep["outcome"] or {}
+        if out.get("success"):
+            verdict = f"SUCCESS in {out.get('time_to_success_s')} s"
+        else:
+            verdict = f"not done (state {out.get('state', 'unknown')})"
+        print(f"  episode ({ep['phase']}): {ep['task'] or 'no task'}: {verdict}")
+        lat = ep.get("latency_ms", {}).get("metrics.input_to_command_ms")
         if lat:
-            print(f"  input-to-command latency p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms")
-        print(f"  episode: {s['episode']} ({rec['duration_s']:.1f} s, {rec['messages']} messages)")
-        print(f"  replay it: mirrorlimb replay {s['episode']} --check")
+            print(f"    input-to-command latency p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms")
+        print(f"    {ep['file']} ({ep['duration_s']:.1f} s, {ep['messages']} messages)")
+        print(f"    replay it: mirrorlimb replay {ep['file']} --check")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -49,6 +49,7 @@ from mirrorlimb.control.records import (
 from mirrorlimb.control.retarget import DexRetargeter, GripperMapper, make_retargeter
 from mirrorlimb.control.task import TaskMonitor, object_rows
 from mirrorlimb.control.teleop import ArmIntent, ArmTeleop, Event, Source
+from mirrorlimb.errors import StateError
 from mirrorlimb.geometry import F64
 from mirrorlimb.inputs.hub import InputHub, Sample, SlotSnapshot
 from mirrorlimb.robots import Robot
@@ -210,10 +211,12 @@ class Pipeline:
     def request_reset(self, seed: int | None = None) -> int:
         """Put the robot home and lay the scene out anew from ``seed`` (default: the next
         one); thread-safe. Applied at the start of the next tick and recorded with it, so
-        replay applies it at the same tick. Refused (ValueError) while an arm is engaged."""
+        replay applies it at the same tick. Refused (StateError) while an arm is engaged."""
         engaged = [side for side, on in self.engaged().items() if on]
         if engaged:
-            raise ValueError(f"reset refused: arm {', '.join(engaged)} engaged; release it first")
+            raise StateError(
+                f"reset refused: the {' and '.join(engaged)} arm is engaged; release it first"
+            )
         if seed is None:
             seed = (self.scene_seed + 1) if self.scene_seed is not None else self.cfg.task.seed
         self.queue_reset(seed)

@@ -19,6 +19,8 @@ Handle (controller) mode — the mapping, all buttons xr-standard indices, confi
 - not engaged: thumbstick press + trigger held = move this arm slowly home.
 - recording, left controller, not engaged: X (4) = start, Y (5) = stop and save, thumbstick press
   held ``discard_hold_ms`` (trigger released) = discard.
+- scene, right controller, not engaged: A (4) and B (5) held together ``reset_hold_ms`` = put
+  the robot home and lay the scene out anew (the daemon refuses it while an arm is engaged).
 
 Gesture (hand) mode: the wrist target follows the hand's Wrist joint relative to engagement, the
 fingers are retargeted while engaged. Engagement toggles when the thumb and little fingertips
@@ -57,6 +59,7 @@ class Event(enum.Enum):
     RECORD_START = "record_start"
     RECORD_STOP = "record_stop"
     RECORD_DISCARD = "record_discard"
+    SCENE_RESET = "scene_reset"
 
 
 @dataclass(slots=True)
@@ -196,6 +199,8 @@ class ArmTeleop:
         self._prev_buttons: tuple[bool, ...] = ()
         self._discard_since_ns: int | None = None
         self._discard_fired = False
+        self._reset_since_ns: int | None = None
+        self._reset_fired = False
         self._pinch_since_ns: int | None = None
         self._pinch_latched = False
         self._gesture_engaged = False
@@ -353,6 +358,12 @@ class ArmTeleop:
                     edge(cfg.roll_minus_button),
                     stick and not trigger,
                 )
+            else:
+                self._reset_chord(
+                    t_ns,
+                    _pressed(h, cfg.roll_plus_button, cfg.engage_threshold)
+                    and _pressed(h, cfg.roll_minus_button, cfg.engage_threshold),
+                )
         th = it.theta
         th[0], th[1], th[2] = _rotvec(_mul(_quat(quat), _conj(_quat(self._anchor_in_quat))))
         th[3] = _value(h, cfg.closure_button)
@@ -394,6 +405,18 @@ class ArmTeleop:
         else:
             self._discard_since_ns = None
             self._discard_fired = False
+
+    def _reset_chord(self, t_ns: int, held: bool) -> None:
+        """A + B held ``reset_hold_ms``: one SCENE_RESET event per hold."""
+        if not held:
+            self._reset_since_ns = None
+            self._reset_fired = False
+            return
+        if self._reset_since_ns is None:
+            self._reset_since_ns = t_ns
+        if (t_ns - self._reset_since_ns) / 1e6 >= self.cfg.reset_hold_ms and not self._reset_fired:
+            self.intent.events.append(Event.SCENE_RESET)
+            self._reset_fired = True
 
     def _step_hand(
         self, t_ns: int, hand: Hand, fresh: bool, wrist_pos_m: F64, wrist_quat: F64

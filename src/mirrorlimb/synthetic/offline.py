@@ -12,6 +12,7 @@ exactly as the daemon's transports hand them over. The outcome is the pipeline's
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -66,6 +67,7 @@ def run_task(
     settle_s: float = 1.0,
     pipeline: Pipeline | None = None,
     recorder: Any = None,
+    on_tick: Callable[[Pipeline, str], None] | None = None,
 ) -> TaskRun:
     """Lay the scene out from ``seed``, let it settle, do the task with the synthetic operator
     (``mode`` "controller" or "hand") and report the outcome."""
@@ -77,8 +79,8 @@ def run_task(
     hub = pipeline.hub if pipeline is not None else InputHub()
     p = pipeline if pipeline is not None else Pipeline(cfg, robot, hub)
     p.recorder = recorder
-    t_ns = 0
     period = p.period_ns
+    t_ns = p.info.t_ns + period if p.ticks else 0  # a reused pipeline's clock goes on
     p.queue_reset(seed)
     for _ in range(max(1, round(settle_s * p.rate_hz))):
         p.tick(t_ns)
@@ -95,6 +97,7 @@ def run_task(
     events: list[tuple[float, str]] = []
     t0 = t_ns
     carried: list[F64] = []
+    t_seen = plan.time_of("lift") if place else None  # when the operator looks at the grasp
     lift_start = float(poses[obj, 2])
     lifted = 0.0
     if mode == "controller":
@@ -109,7 +112,10 @@ def run_task(
                 next_frame_ns += int(NS / _CONTROLLER_HZ)
             info = p.tick(t_ns)
             t_ns += period
+            t_seen = _look(p, plan, (t_ns - t0) / NS - 0.5, t_seen, side, obj)
             _observe(p, plan, (t_ns - t0) / NS - 0.5, side, obj, carried)
+            if on_tick is not None:
+                on_tick(p, plan.at((t_ns - t0) / NS - 0.5)[2])
             lifted = max(lifted, float(p.sim.object_poses()[obj, 2]) - lift_start)
             if info.task_event is not None:
                 events.append(((t_ns - t0) / NS, info.task_event))
@@ -133,7 +139,10 @@ def run_task(
                 engaged = True
             info = p.tick(t_ns)
             t_ns += period
+            t_seen = _look(p, plan, (t_ns - engage_at) / NS, t_seen, side, obj)
             _observe(p, plan, (t_ns - engage_at) / NS, side, obj, carried)
+            if on_tick is not None:
+                on_tick(p, plan.at((t_ns - engage_at) / NS)[2])
             lifted = max(lifted, float(p.sim.object_poses()[obj, 2]) - lift_start)
             if info.task_event is not None:
                 events.append(((t_ns - t0) / NS, info.task_event))
@@ -156,6 +165,18 @@ def run_task(
         lifted_m=lifted,
         events=events,
     )
+
+
+def _look(
+    p: Pipeline, plan: PickPlacePlan, t_plan: float, t_seen: float | None, side: str, obj: int
+) -> float | None:
+    """At ``t_seen`` (the end of the lift) the operator looks where the object sits in the hand
+    and aims the placing accordingly (as a person watching would); once."""
+    if t_seen is None or t_plan < t_seen:
+        return t_seen
+    wrist, _ = p.sim.ee_pose(side)
+    plan.observe_grasp(p.sim.object_poses()[obj, :3], wrist)
+    return None
 
 
 def _observe(p: Pipeline, plan: PickPlacePlan, t_plan: float, side: str, obj: int,

@@ -5,12 +5,13 @@
   coordinates, quantised like the page) at a fixed rate from a :data:`ControllerScript`.
 - hands: :class:`mirrorlimb.synthetic.hand.SyntheticHandSender` sends MirrorLimb UDP packets
   from a hand script.
-- :func:`demo_controller_script` / :func:`demo_hand_script`: a scripted reach, grasp, lift and
-  place, with the controller and with hand tracking; :func:`run_demo_operator` runs both
-  phases against a daemon (what ``mirrorlimb demo`` and the end-to-end tests use), and
-  :func:`demo_operator_process` runs it in a process of its own, engaging through the HTTP API,
-  as ``mirrorlimb demo`` does (a headset is another machine: an operator in the daemon's process
-  would compete with the control thread for the interpreter lock).
+- :class:`DaemonApi`: the HTTP API (status, engage, reset, record) over HTTPS with the token.
+- :func:`run_demo_operator`: the robot's task (:mod:`mirrorlimb.synthetic.task` plans it from
+  what ``/api/status`` shows of the scene) with a controller, then, for a dexterous hand, a
+  second episode with the tracked hand (what ``mirrorlimb demo`` and the end-to-end tests use);
+  :func:`demo_operator_process` runs it in a process of its own, as ``mirrorlimb demo`` does
+  (a headset is another machine: an operator in the daemon's process would compete with the
+  control thread for the interpreter lock).
 
 Times here are wall-clock (``time.monotonic``): this is a client of the real daemon.
 """
@@ -18,7 +19,6 @@ Times here are wall-clock (``time.monotonic``): this is a client of the real dae
 from __future__ import annotations
 
 import asyncio
-import itertools
 import json
 import logging
 import ssl
@@ -33,7 +33,7 @@ import numpy as np
 import socketio
 
 from mirrorlimb.geometry import F64
-from mirrorlimb.synthetic.hand import PRESETS, HandShape, SyntheticHandSender, interpolate
+from mirrorlimb.synthetic.hand import SyntheticHandSender
 from mirrorlimb.wire import frames
 
 log = logging.getLogger(__name__)
@@ -88,81 +88,6 @@ def webxr_delta(robot_delta_m: F64) -> F64:
     """A displacement in the robot frame expressed in WebXR (the operator moves the controller
     by this to move the wrist by ``robot_delta_m``)."""
     return frames.robot_to_webxr_position(np.asarray(robot_delta_m, dtype=np.float64))
-
-
-def _ramp(t: float, t0: float, t1: float) -> float:
-    """0 before t0, 1 after t1, smooth in between."""
-    if t <= t0:
-        return 0.0
-    if t >= t1:
-        return 1.0
-    x = (t - t0) / (t1 - t0)
-    return x * x * (3.0 - 2.0 * x)
-
-
-# Waypoints of the demo task for one wrist, robot-frame displacements from the engage point (m)
-# with the hand closure at each: (time s, delta, closure). The whole path is inside the G1
-# arms' reach at the home wrist orientation (tests/test_operator.py: the IK converges on every
-# tick of it, either arm). It was sized for the old G1 home (6 cm of reach forward and down);
-# from the current one the wrist walks >= 18 cm along every axis (docs/robots.md).
-_TASK: tuple[tuple[float, tuple[float, float, float], float], ...] = (
-    (0.0, (0.0, 0.0, 0.0), 0.0),
-    (2.0, (0.02, 0.0, -0.03), 0.0),  # reach
-    (3.0, (0.02, 0.0, -0.03), 1.0),  # grasp
-    (4.5, (0.02, 0.0, 0.02), 1.0),  # lift
-    (6.0, (0.01, 0.05, 0.02), 1.0),  # carry
-    (7.0, (0.01, 0.05, -0.03), 1.0),  # place
-    (8.0, (0.01, 0.05, -0.03), 0.0),  # release
-    (9.5, (0.0, 0.02, 0.02), 0.0),  # retract
-)
-TASK_DURATION_S = _TASK[-1][0]
-
-
-def task_at(t: float) -> tuple[F64, float]:
-    """The task's robot-frame wrist displacement (m) and closure 0..1 at ``t`` seconds."""
-    if t <= _TASK[0][0]:
-        return np.array(_TASK[0][1]), _TASK[0][2]
-    for (ta, da, ca), (tb, db, cb) in itertools.pairwise(_TASK):
-        if t <= tb:
-            s = _ramp(t, ta, tb)
-            d = np.array(da) + s * (np.array(db) - np.array(da))
-            return d, ca + s * (cb - ca)
-    return np.array(_TASK[-1][1]), _TASK[-1][2]
-
-
-def demo_controller_script(
-    side: str = "right", engage_at_s: float = 0.5, start_webxr_m: F64 | None = None
-) -> ControllerScript:
-    """Hold squeeze from ``engage_at_s``, do the task with trigger as closure, then release."""
-    p0 = (
-        np.array([0.2 if side == "right" else -0.2, 1.0, -0.3])
-        if start_webxr_m is None
-        else np.asarray(start_webxr_m, dtype=np.float64)
-    )
-    end = engage_at_s + TASK_DURATION_S
-
-    def script(t: float) -> dict[str, ControllerState]:
-        if t < engage_at_s or t > end + 0.5:
-            return {side: ControllerState(p0.copy())}
-        d, closure = task_at(min(t, end) - engage_at_s)
-        pos = p0 + webxr_delta(d)
-        engaged = t <= end
-        return {side: ControllerState(pos, squeeze=1.0 if engaged else 0.0, trigger=closure)}
-
-    return script
-
-
-def demo_hand_script(side: str = "right") -> Callable[[float], Mapping[str, Any]]:
-    """Hand-tracking version of the task (robot frame, for SyntheticHandSender): the hand
-    follows the same waypoints; closure blends open -> pinch."""
-    base = {"left": np.array([0.30, 0.20, 0.95]), "right": np.array([0.30, -0.20, 0.95])}[side]
-
-    def script(t: float) -> dict[str, tuple[HandShape, F64, F64]]:
-        d, closure = task_at(t)
-        shape = interpolate(PRESETS["open"], PRESETS["pinch"], closure)
-        return {side: (shape, base + d, IDENTITY.copy())}
-
-    return script
 
 
 class ControllerOperator:
@@ -227,6 +152,41 @@ class OperatorReport:
     controller_frames: int = 0
     hand_packets: int = 0
     phases: list[str] = field(default_factory=list)
+    #: the task's progress as the daemon reported it after each phase (what the operator saw)
+    progress: dict[str, Any] = field(default_factory=dict)
+
+
+class DaemonApi:
+    """The daemon's HTTP API over HTTPS with the token (what a page or a script calls)."""
+
+    def __init__(self, host: str, port: int, token: str, *, cafile: str | Path | None) -> None:
+        self.base = f"https://{host}:{port}"
+        self._headers = {"Authorization": f"Bearer {token}"}
+        self._ssl = _ssl_context(cafile)
+
+    async def _request(self, method: str, path: str, body: Any = None) -> dict[str, Any]:
+        conn = aiohttp.TCPConnector(ssl=self._ssl)
+        async with (
+            aiohttp.ClientSession(connector=conn) as session,
+            session.request(method, self.base + path, json=body, headers=self._headers) as resp,
+        ):
+            text = await resp.text()
+            if resp.status != 200:
+                raise RuntimeError(f"{method} {path}: {resp.status} {text}")
+            out: dict[str, Any] = json.loads(text)
+            return out
+
+    async def status(self) -> dict[str, Any]:
+        return await self._request("GET", "/api/status")
+
+    async def engage(self, side: str, on: bool) -> None:
+        await self._request("POST", "/api/engage", {"arm": side, "engaged": on})
+
+    async def reset(self, seed: int | None = None) -> dict[str, Any]:
+        return await self._request("POST", "/api/reset", {} if seed is None else {"seed": seed})
+
+    async def record(self, action: str) -> dict[str, Any]:
+        return await self._request("POST", f"/api/record/{action}")
 
 
 async def run_demo_operator(
@@ -236,80 +196,79 @@ async def run_demo_operator(
     token: str,
     *,
     cafile: str | Path | None,
-    engage: Callable[[str, bool], Any] | None = None,
-    side: str = "right",
     hands: bool = True,
 ) -> OperatorReport:
-    """The demo: the task with the controller, then with hand tracking over UDP.
-
-    ``engage(side, on)`` engages the arm for the hand phase (the daemon's API); hand-mode
-    engagement by gesture is covered by the teleop tests.
+    """The demo: the robot's task (pick the object, put it on the target) with a controller,
+    planned from what ``/api/status`` shows of the scene; then, for a robot with a dexterous
+    hand, a second episode (record stop, scene reset, record start) in which the tracked hand
+    does it again over UDP, engaged through the API.
     """
+    from mirrorlimb.robots import parse_robot_toml, robot_folder
+    from mirrorlimb.synthetic.task import controller_script, hand_script, plan_from_status
+
+    api = DaemonApi(host, port, token, cafile=cafile)
     report = OperatorReport()
+    status = await _settled_status(api)
+    robot = str(status["robot"])
+    definition = parse_robot_toml(robot, robot_folder(robot))
+    task = definition.task
+    if task is None:
+        raise RuntimeError(f"robot {robot} has no task to demonstrate")
+    side = task.arm
+    scale = float(status["robot_state"]["motion_scale"])
+    plan = plan_from_status(task, status, side)
+    script, duration = controller_script(plan, side, scale)
     op = ControllerOperator(f"https://{host}:{port}", token, cafile=cafile)
     await op.connect()
     try:
-        duration = 0.5 + TASK_DURATION_S + 1.0
-        await op.run(demo_controller_script(side), duration)
+        await op.run(script, duration + 1.0)
         report.controller_frames = op.sent
         report.phases.append("controller")
     finally:
         await op.close()
-    if not hands:
+    report.progress["controller"] = (await api.status())["robot_state"]["task"]
+    hand = next((h for h in definition.hands if h.name == side), None)
+    if not hands or hand is None or hand.kind == "gripper":
         return report
-    # controller gone: after the stale timeout the arm falls back to the hand (auto mode)
-    sender = SyntheticHandSender(host, udp_port, token=token, script=demo_hand_script(side))
+    # a second episode: the scene laid out anew, the tracked hand does the task
+    await api.record("stop")
+    await asyncio.sleep(0.3)  # the controller's stream goes stale: the arm takes the hand
+    await api.reset()
+    status = await _settled_status(api)
+    await api.record("start")
+    plan = plan_from_status(task, status, side)
+    engage_at_s = 0.5
+    base = hand_script(plan, side, scale)
+
+    def delayed(t: float) -> Mapping[str, Any]:
+        return base(max(0.0, t - engage_at_s))
+
+    sender = SyntheticHandSender(host, udp_port, token=token, script=delayed)
     await sender.start()
     try:
-        await asyncio.sleep(0.5)
-        if engage is not None:
-            await _maybe_await(engage(side, True))
-        await asyncio.sleep(TASK_DURATION_S)
-        if engage is not None:
-            await _maybe_await(engage(side, False))
+        await asyncio.sleep(engage_at_s)
+        await api.engage(side, True)
+        await asyncio.sleep(plan.duration_s + 0.8)
+        await api.engage(side, False)
         await asyncio.sleep(0.3)
         report.hand_packets = sender.sent
         report.phases.append("hand")
     finally:
         await sender.close()
+    report.progress["hand"] = (await api.status())["robot_state"]["task"]
     return report
 
 
-async def _maybe_await(x: Any) -> Any:
-    if asyncio.iscoroutine(x) or isinstance(x, asyncio.Future):
-        return await x
-    return x
+async def _settled_status(api: DaemonApi, settle_s: float = 1.0) -> dict[str, Any]:
+    """The status once the objects rest (as an operator looks before reaching)."""
+    await asyncio.sleep(settle_s)
+    return await api.status()
 
 
 def _ssl_context(cafile: str | Path | None) -> ssl.SSLContext:
     if cafile is not None:
         return ssl.create_default_context(cafile=str(cafile))
     return ssl.create_default_context()
-
-
-def api_engage(
-    host: str, port: int, token: str, *, cafile: str | Path | None
-) -> Callable[[str, bool], Any]:
-    """An ``engage(side, on)`` that asks the daemon over HTTPS (``POST /api/engage``).
-
-    Raises ``RuntimeError`` when the daemon answers with anything but 200.
-    """
-
-    async def engage(side: str, on: bool) -> None:
-        url = f"https://{host}:{port}/api/engage"
-        conn = aiohttp.TCPConnector(ssl=_ssl_context(cafile))
-        async with (
-            aiohttp.ClientSession(connector=conn) as session,
-            session.post(
-                url,
-                json={"arm": side, "engaged": on},
-                headers={"Authorization": f"Bearer {token}"},
-            ) as resp,
-        ):
-            if resp.status != 200:
-                raise RuntimeError(f"POST /api/engage: {resp.status} {await resp.text()}")
-
-    return engage
 
 
 def demo_operator_process(
@@ -331,7 +290,6 @@ def demo_operator_process(
                 udp_port,
                 token,
                 cafile=cafile,
-                engage=api_engage(host, port, token, cafile=cafile),
                 hands=hands,
             )
         )

@@ -25,6 +25,8 @@ from mirrorlimb.robots.task import TaskDef
 from mirrorlimb.synthetic.hand import PRESETS, HandShape, interpolate
 from mirrorlimb.synthetic.operator import IDENTITY, ControllerState, webxr_delta
 
+#: The waypoints that carry, place and leave the object: shifted by what the grasp showed.
+_PLACING = frozenset({"carry", "lower", "open", "retreat", "rise"})
 #: How high the object is lifted before it is carried, m.
 LIFT_M = 0.10
 #: A human hand before a retargeted grasp: thumb spread wide, fingers straight (the thumb of
@@ -89,8 +91,12 @@ class PickPlacePlan:
         put = g_tgt - grasp
         away = put + approach
         self.speed_m_s = speed_m_s
+        # over the pre-grasp at the home height first: a straight line down from home would
+        # sweep the fingers across the object
+        above = np.array([pre[0], pre[1], max(pre[2], home[2])])
         steps: list[tuple[str, F64, float, float]] = [  # name, wrist, closure, extra dwell s
             ("engage", home, 0.0, 0.5),
+            ("clear", above, 0.0, 0.1),
             ("pre-grasp", pre, 0.0, 0.3),
             ("grasp", at, 0.0, 0.3),
             ("close", at, 1.0, 0.8),
@@ -116,6 +122,27 @@ class PickPlacePlan:
             prev = wrist
         self.duration_s = t
         self.home_m = home
+        self._grasp_world = grasp
+        #: added to the placing waypoints once the grasp is seen (:meth:`observe_grasp`)
+        self.place_shift_m = np.zeros(3)
+
+    def observe_grasp(self, object_m: F64, wrist_m: F64) -> F64:
+        """After lifting, look where the object really is in the hand and aim the placing so
+        that the object (not the planned grasp point) lands on the target; returns the shift."""
+        held = np.asarray(object_m, dtype=np.float64) - np.asarray(wrist_m, dtype=np.float64)
+        self.place_shift_m = self._grasp_world - held
+        self.place_shift_m[2] = min(self.place_shift_m[2], 0.02)  # never push it into the target
+        return self.place_shift_m.copy()
+
+    def _wrist(self, wp: Waypoint) -> F64:
+        return wp.wrist_m + self.place_shift_m if wp.name in _PLACING else wp.wrist_m
+
+    def time_of(self, name: str) -> float:
+        """When waypoint ``name`` is reached, s from engaging."""
+        for wp in self.waypoints:
+            if wp.name == name:
+                return wp.t_s
+        raise KeyError(name)
 
     def at(self, t: float) -> tuple[F64, float, str]:
         """Wrist target (m), closure and the waypoint being approached at ``t`` s from engage."""
@@ -124,17 +151,14 @@ class PickPlacePlan:
             return self.home_m.copy(), 0.0, wps[0].name
         prev_t, prev_p, prev_c = 0.0, self.home_m, 0.0
         for wp in wps:
+            p = self._wrist(wp)
             if t <= wp.t_s:
                 span = wp.t_s - prev_t
                 s = _ramp(min(1.0, (t - prev_t) / span)) if span > 0 else 1.0
-                return (
-                    prev_p + s * (wp.wrist_m - prev_p),
-                    prev_c + s * (wp.closure - prev_c),
-                    wp.name,
-                )
-            prev_t, prev_p, prev_c = wp.t_s, wp.wrist_m, wp.closure
+                return prev_p + s * (p - prev_p), prev_c + s * (wp.closure - prev_c), wp.name
+            prev_t, prev_p, prev_c = wp.t_s, p, wp.closure
         last = wps[-1]
-        return last.wrist_m.copy(), last.closure, "done"
+        return self._wrist(last).copy(), last.closure, "done"
 
 
 def controller_script(

@@ -99,6 +99,7 @@ ENGINEIO_OVERHEAD_BYTES = 1024
 StatusFn = Callable[[], Mapping[str, Any]]
 RecordFn = Callable[[str], Mapping[str, Any] | Awaitable[Mapping[str, Any]]]
 EngageFn = Callable[[str, bool], Mapping[str, Any]]
+ResetFn = Callable[[int | None], Mapping[str, Any]]
 
 
 @dataclass(slots=True)
@@ -156,6 +157,7 @@ class WebServer:
         status: StatusFn | None = None,
         on_record: RecordFn | None = None,
         on_engage: EngageFn | None = None,
+        on_reset: ResetFn | None = None,
         clock_ns: Callable[[], int] = time.monotonic_ns,
         client_dir: str | Path | None = None,
         latest_dir: str | Path | None = None,
@@ -170,6 +172,7 @@ class WebServer:
         self._status = status
         self._on_record = on_record
         self._on_engage = on_engage
+        self._on_reset = on_reset
         self._clock_ns = clock_ns
         self.client_dir = Path(client_dir) if client_dir is not None else CLIENT_DIR
         if latest_dir is not None:
@@ -315,6 +318,7 @@ class WebServer:
         r.add_get("/api/status", self._api_status)
         r.add_post("/api/record/{action}", self._api_record)
         r.add_post("/api/engage", self._api_engage)
+        r.add_post("/api/reset", self._api_reset)
         r.add_get("/api/latest/handle", self._api_latest_handle)
         r.add_get("/api/latest/hand", self._api_latest_hand)
         modules = self.client_dir / "js"
@@ -413,6 +417,23 @@ class WebServer:
         if callback is None:
             return web.json_response({"error": "engage not available"}, status=503)
         return await self._call(lambda: callback(str(arm), bool(engaged)))
+
+    async def _api_reset(self, request: web.Request) -> web.StreamResponse:
+        try:
+            body = await self._read_json(request)
+        except ProtocolError as exc:
+            return web.json_response({"error": str(exc)}, status=400)
+        seed = body.get("seed") if isinstance(body, dict) else None
+        if not isinstance(body, dict) or not (
+            seed is None or (isinstance(seed, int) and not isinstance(seed, bool) and seed >= 0)
+        ):
+            return web.json_response(
+                {"error": 'expected {} or {"seed": a non-negative integer}'}, status=400
+            )
+        callback = self._on_reset
+        if callback is None:
+            return web.json_response({"error": "reset not available"}, status=503)
+        return await self._call(lambda: callback(seed))
 
     async def _api_latest_handle(self, request: web.Request) -> web.StreamResponse:
         doc = self.latest_handle_document()
