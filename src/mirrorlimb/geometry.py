@@ -1,8 +1,10 @@
-"""Quaternion and rotation helpers, vectorised over leading axes.
+"""Quaternion and rotation helpers: arrays vectorised over leading axes, and scalar tuples.
 
 Quaternions are ``quat_xyzw`` (scalar last, the wire order of the paper's tables) everywhere
-inside MirrorLimb; MuJoCo's ``wxyz`` is converted only in ``sim``. All functions accept arrays
-of shape ``(..., 4)`` / ``(..., 3, 3)`` and return new arrays.
+inside MirrorLimb; MuJoCo's ``wxyz`` is converted only in ``sim``. The array functions accept
+arrays of shape ``(..., 4)`` / ``(..., 3, 3)`` and return new arrays; the ``*_tuple_*`` functions
+at the end do the same maths on one quaternion as a plain tuple (the per-tick path), and are
+also what the numba kernels compile.
 """
 
 from __future__ import annotations
@@ -128,23 +130,6 @@ def xyzw_from_matrix(R: NDArray[np.floating]) -> F64:
     return normalize_xyzw(q)
 
 
-#: A quaternion as a plain ``(x, y, z, w)`` tuple, for per-tick scalar math without arrays.
-QuatTuple = tuple[float, float, float, float]
-
-
-def multiply_tuple_xyzw(a: QuatTuple, b: QuatTuple) -> QuatTuple:
-    """Hamilton product ``a * b`` of plain tuples: the same arithmetic as
-    :func:`multiply_xyzw`'s single-quaternion path, operation for operation."""
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return (
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-        aw * bw - ax * bx - ay * by - az * bz,
-    )
-
-
 def multiply_xyzw(a_xyzw: NDArray[np.floating], b_xyzw: NDArray[np.floating]) -> F64:
     """Hamilton product ``a * b`` (rotation b first, then a)."""
     a = np.asarray(a_xyzw, dtype=np.float64)
@@ -250,3 +235,144 @@ def matrix_from_axis_angle(axis: F64, angle: float) -> F64:
     K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
     out: F64 = np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * (K @ K)
     return out
+
+
+# --- scalar helpers ---------------------------------------------------------------------------
+# One quaternion per tick (the gate, teleop, the smoother) as plain tuples, without an array per
+# intermediate. Each is the same arithmetic, operation for operation, as the single-quaternion
+# path of its array twin below (so results are bit-identical), and plain Python that numba
+# compiles too: ``mirrorlimb.control.kernels`` jit-compiles these very functions, so the maths
+# is written once. They call only ``math`` and each other.
+
+#: A quaternion as a plain ``(x, y, z, w)`` tuple, for per-tick scalar math without arrays.
+QuatTuple = tuple[float, float, float, float]
+#: A rotation vector (axis * angle, rad) as a plain tuple.
+RotvecTuple = tuple[float, float, float]
+#: A 3x3 matrix as a plain row-major 9-tuple.
+Matrix3Tuple = tuple[float, float, float, float, float, float, float, float, float]
+
+#: Below this sine of the half angle, a rotation vector uses the small-angle limit.
+_SMALL_SIN = 1e-12
+
+
+def tuple_xyzw(q_xyzw: NDArray[np.floating]) -> QuatTuple:
+    """The (4,) array ``q_xyzw`` as a plain tuple of Python floats."""
+    x, y, z, w = q_xyzw.tolist()
+    return (x, y, z, w)
+
+
+def normalize_tuple_xyzw(q: QuatTuple) -> QuatTuple:
+    """Unit quaternion with w >= 0 (:func:`normalize_xyzw`). ``q`` must not be zero."""
+    x, y, z, w = q
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    if w < 0.0:
+        n = -n
+    return (x / n, y / n, z / n, w / n)
+
+
+def conjugate_tuple_xyzw(q: QuatTuple) -> QuatTuple:
+    """Inverse of a unit quaternion (:func:`conjugate_xyzw`: x * -1.0, ...)."""
+    return (q[0] * -1.0, q[1] * -1.0, q[2] * -1.0, q[3])
+
+
+def multiply_tuple_xyzw(a: QuatTuple, b: QuatTuple) -> QuatTuple:
+    """Hamilton product ``a * b`` (rotation b first, then a) (:func:`multiply_xyzw`)."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return (
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+        aw * bw - ax * bx - ay * by - az * bz,
+    )
+
+
+def tuple_xyzw_from_rotvec(v: RotvecTuple) -> QuatTuple:
+    """Quaternion of a rotation vector ``v`` (axis * angle, rad) (:func:`xyzw_from_rotvec`)."""
+    x, y, z = v
+    ang = math.sqrt(x * x + y * y + z * z)
+    k = math.sin(0.5 * ang) / ang if ang > 1e-12 else 0.5
+    return (x * k, y * k, z * k, math.cos(0.5 * ang))
+
+
+def rotvec_from_unit_tuple_xyzw(q: QuatTuple) -> RotvecTuple:
+    """Rotation vector (rad, angle in [0, pi]) of a unit quaternion, taken as it is (not
+    renormalised; the sign of w is made non-negative)."""
+    x, y, z, w = q
+    if w < 0.0:
+        x, y, z, w = -x, -y, -z, -w
+    s = math.sqrt(x * x + y * y + z * z)
+    if s < _SMALL_SIN:
+        return (2.0 * x, 2.0 * y, 2.0 * z)
+    k = 2.0 * math.atan2(s, w) / s
+    return (x * k, y * k, z * k)
+
+
+def rotvec_from_tuple_xyzw(q: QuatTuple) -> RotvecTuple:
+    """Rotation vector (rad, angle in [0, pi]) of a quaternion of any norm, normalised first
+    (:func:`rotvec_from_xyzw`); NaN if ``q`` is zero or not finite."""
+    x, y, z, w = q
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    if not (n > 0.0 and math.isfinite(n)):
+        return (math.nan, math.nan, math.nan)
+    return rotvec_from_unit_tuple_xyzw(normalize_tuple_xyzw(q))
+
+
+def angle_between_tuple_xyzw(a: QuatTuple, b: QuatTuple) -> float:
+    """Geodesic angle (rad, in [0, pi]) between unit quaternions (:func:`angle_between_xyzw`)."""
+    d = abs(a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3])
+    return 2.0 * math.acos(d if d < 1.0 else 1.0)
+
+
+def slerp_tuple_xyzw(a: QuatTuple, b: QuatTuple, f: float) -> QuatTuple:
+    """Spherical interpolation from unit ``a`` (f = 0) to unit ``b`` (f = 1) the short way,
+    normalised (w >= 0); linear where the two are within ~0.06 deg."""
+    d = a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3]
+    if d < 0.0:
+        b = (-b[0], -b[1], -b[2], -b[3])
+        d = -d
+    if d > 0.9999995:
+        wa, wb = 1.0 - f, f
+    else:
+        th = math.acos(d)
+        s = math.sin(th)
+        wa, wb = math.sin((1.0 - f) * th) / s, math.sin(f * th) / s
+    return normalize_tuple_xyzw(
+        (
+            wa * a[0] + wb * b[0],
+            wa * a[1] + wb * b[1],
+            wa * a[2] + wb * b[2],
+            wa * a[3] + wb * b[3],
+        )
+    )
+
+
+def scaled_matrix_tuple_from_xyzw(q: QuatTuple) -> Matrix3Tuple:
+    """``|q|^2`` times the rotation matrix of ``q`` (any norm, not normalised), row-major: the
+    homogeneous form, so a caller divides once by ``|q|^2`` instead of normalising ``q``."""
+    x, y, z, w = q
+    return (
+        w * w + x * x - y * y - z * z,
+        2.0 * (x * y - z * w),
+        2.0 * (x * z + y * w),
+        2.0 * (x * y + z * w),
+        w * w - x * x + y * y - z * z,
+        2.0 * (y * z - x * w),
+        2.0 * (x * z - y * w),
+        2.0 * (y * z + x * w),
+        w * w - x * x - y * y + z * z,
+    )
+
+
+#: The scalar helpers numba compiles (``mirrorlimb.control.kernels``), callees first.
+SCALAR_HELPERS = (
+    normalize_tuple_xyzw,
+    conjugate_tuple_xyzw,
+    multiply_tuple_xyzw,
+    tuple_xyzw_from_rotvec,
+    rotvec_from_unit_tuple_xyzw,
+    rotvec_from_tuple_xyzw,
+    angle_between_tuple_xyzw,
+    slerp_tuple_xyzw,
+    scaled_matrix_tuple_from_xyzw,
+)

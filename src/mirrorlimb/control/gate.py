@@ -51,7 +51,15 @@ from numpy.typing import NDArray
 
 from mirrorlimb.config import GateConfig
 from mirrorlimb.control import kernels
-from mirrorlimb.control.smoothing import PoseSmoother, Quat
+from mirrorlimb.control.smoothing import PoseSmoother
+from mirrorlimb.geometry import (
+    QuatTuple,
+    angle_between_tuple_xyzw,
+    normalize_tuple_xyzw,
+    rotvec_from_tuple_xyzw,
+    slerp_tuple_xyzw,
+    tuple_xyzw,
+)
 
 F64 = NDArray[np.float64]
 
@@ -175,23 +183,10 @@ def handle_theta(quat_xyzw: F64, axes: F64, out: F64 | None = None) -> F64:
     axes = np.asarray(axes, dtype=np.float64)
     if out is None:
         out = np.empty(3 + axes.shape[0])
-    out[:3] = _rotvec(np.asarray(quat_xyzw, dtype=np.float64))
+    # any norm; NaN if degenerate (the gate rejects it)
+    out[:3] = rotvec_from_tuple_xyzw(tuple_xyzw(np.asarray(quat_xyzw, dtype=np.float64)))
     out[3:] = axes
     return out
-
-
-def _rotvec(q: F64) -> F64:
-    """Rotation vector (3,) rad of quaternion ``q`` (4,) xyzw, any norm; NaN if degenerate."""
-    x, y, z, w = q.tolist()
-    n = math.sqrt(x * x + y * y + z * z + w * w)
-    if not (n > 0.0) or not math.isfinite(n):
-        return np.full(3, NAN)
-    if w < 0.0:
-        n = -n
-    x, y, z, w = x / n, y / n, z / n, w / n
-    s = math.sqrt(x * x + y * y + z * z)
-    k = 2.0 if s < 1e-12 else 2.0 * math.atan2(s, w) / s
-    return np.array([x * k, y * k, z * k])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -272,32 +267,9 @@ def _readonly(a: F64) -> F64:
     return v
 
 
-def _angle(a: Quat, b: Quat) -> float:
-    d = abs(a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3])
-    return 2.0 * math.acos(d if d < 1.0 else 1.0)
-
-
 def _dist(a: list[float], b: list[float]) -> float:
     x, y, z = a[0] - b[0], a[1] - b[1], a[2] - b[2]
     return math.sqrt(x * x + y * y + z * z)
-
-
-def _slerp(a: Quat, b: Quat, f: float) -> Quat:
-    d = a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3]
-    if d < 0.0:
-        b = (-b[0], -b[1], -b[2], -b[3])
-        d = -d
-    if d > 0.9999995:
-        wa, wb = 1.0 - f, f
-    else:
-        th = math.acos(d)
-        s = math.sin(th)
-        wa, wb = math.sin((1.0 - f) * th) / s, math.sin(f * th) / s
-    x, y, z, w = (wa * a[i] + wb * b[i] for i in range(4))
-    n = math.sqrt(x * x + y * y + z * z + w * w)
-    if w < 0.0:
-        n = -n
-    return (x / n, y / n, z / n, w / n)
 
 
 class _JointGate:
@@ -537,20 +509,20 @@ class ArmGate(_JointGate):
         super().__init__(cfg, n_theta, n_phi, stale_timeout_ns)
         self._smoother = PoseSmoother(cfg)
         self._p_ref = [0.0, 0.0, 0.0]  # jump reference (last consistent sample)
-        self._q_ref: Quat = (0.0, 0.0, 0.0, 1.0)
+        self._q_ref: QuatTuple = (0.0, 0.0, 0.0, 1.0)
         self._p_cand = [0.0, 0.0, 0.0]
-        self._q_cand: Quat = (0.0, 0.0, 0.0, 1.0)
+        self._q_cand: QuatTuple = (0.0, 0.0, 0.0, 1.0)
         self._p_in = [0.0, 0.0, 0.0]  # layer 1 reference: the last accepted input
-        self._q_in: Quat = (0.0, 0.0, 0.0, 1.0)
+        self._q_in: QuatTuple = (0.0, 0.0, 0.0, 1.0)
         self._p_exec = [0.0, 0.0, 0.0]  # target of the last executed frame
-        self._q_exec: Quat = (0.0, 0.0, 0.0, 1.0)
+        self._q_exec: QuatTuple = (0.0, 0.0, 0.0, 1.0)
         self._target_pos = np.zeros(3)
         self._target_quat = np.array([0.0, 0.0, 0.0, 1.0])
         self._t_pos = _readonly(self._target_pos)
         self._t_quat = _readonly(self._target_quat)
         self._hold = PreResult(False, self._t_pos, self._t_quat, self._q_warm, None)
         self._target_list = [0.0, 0.0, 0.0]
-        self._target_q: Quat = (0.0, 0.0, 0.0, 1.0)
+        self._target_q: QuatTuple = (0.0, 0.0, 0.0, 1.0)
         self._ramp_done = True
 
     def reset(self, pos_m: F64, quat_xyzw: F64, theta: F64, phi: F64) -> None:
@@ -583,7 +555,7 @@ class ArmGate(_JointGate):
         if state is None:
             jp = _dist(p, self._p_ref)
             self._f_jp = jp
-            self._f_l3v = max(self._f_l3v, _angle(q, self._q_ref))
+            self._f_l3v = max(self._f_l3v, angle_between_tuple_xyzw(q, self._q_ref))
             self._f_jpp = jp <= cfg.position_jump_m
             self._f_l3 = self._f_l3v <= cfg.epsilon1_rad
             if self._f_jpp and self._f_l3:
@@ -593,7 +565,7 @@ class ArmGate(_JointGate):
                 consistent = (
                     self._chain > 0
                     and _dist(p, self._p_cand) <= cfg.position_jump_m
-                    and _angle(q, self._q_cand) <= cfg.epsilon1_rad
+                    and angle_between_tuple_xyzw(q, self._q_cand) <= cfg.epsilon1_rad
                     and self._theta_consistent_with_candidate(theta)
                 )
                 self._chain = self._chain + 1 if consistent else 1
@@ -609,7 +581,7 @@ class ArmGate(_JointGate):
             self._anchor(t_ns, p, q, theta)
         # Layer 1: deadband on the input, measured from the last accepted input.
         d1 = _dist(p, self._p_in)
-        r1 = _angle(q, self._q_in)
+        r1 = angle_between_tuple_xyzw(q, self._q_in)
         self._f_l1d, self._f_l1r = d1, r1
         self._f_l1 = d1 >= cfg.delta1_m or r1 >= cfg.delta1_rad
         if self._f_l1:
@@ -619,7 +591,7 @@ class ArmGate(_JointGate):
         sm.step(t_ns, self._p_in, self._q_in)
         self._make_target()
         d2 = _dist(self._target_list, self._p_exec)
-        r2 = _angle(self._target_q, self._q_exec)
+        r2 = angle_between_tuple_xyzw(self._target_q, self._q_exec)
         self._f_l2d, self._f_l2r = d2, r2
         moved = d2 >= cfg.delta2_m or r2 >= cfg.delta2_rad
         if not moved and not self._joint_ramp:
@@ -641,12 +613,12 @@ class ArmGate(_JointGate):
     def _hold_with(self, t_ns: int, reason: str) -> PreResult:
         return self._hold._replace(decision=self._decide(t_ns, False, reason))
 
-    def _set_ref(self, p: list[float], q: Quat, theta: F64) -> None:
+    def _set_ref(self, p: list[float], q: QuatTuple, theta: F64) -> None:
         self._p_ref[:] = p
         self._q_ref = q
         self._theta_ref[:] = theta
 
-    def _anchor(self, t_ns: int, p: list[float], q: Quat, theta: F64) -> None:
+    def _anchor(self, t_ns: int, p: list[float], q: QuatTuple, theta: F64) -> None:
         self._f_anchored = True
         self._need_anchor = False
         self._chain = 0
@@ -660,8 +632,7 @@ class ArmGate(_JointGate):
         """Target = smoothed input, rate-limited from the last executed target while ramping."""
         sm = self._smoother
         sp = sm.pos_m
-        sq_arr = sm.quat_xyzw
-        sq: Quat = (float(sq_arr[0]), float(sq_arr[1]), float(sq_arr[2]), float(sq_arr[3]))
+        sq = tuple_xyzw(sm.quat_xyzw)
         s_list = [float(sp[0]), float(sp[1]), float(sp[2])]
         self._ramp_done = True
         if self._ramping:
@@ -669,14 +640,14 @@ class ArmGate(_JointGate):
             step_m = max(cfg.recovery_speed_m_s * self._dt_s, cfg.delta2_m)
             step_rad = max(cfg.recovery_speed_rad_s * self._dt_s, cfg.delta2_rad)
             d = _dist(s_list, self._p_exec)
-            r = _angle(sq, self._q_exec)
+            r = angle_between_tuple_xyzw(sq, self._q_exec)
             if d > step_m:
                 f = step_m / d
                 pe = self._p_exec
                 s_list = [pe[i] + f * (s_list[i] - pe[i]) for i in range(3)]
                 self._ramp_done = False
             if r > step_rad:
-                sq = _slerp(self._q_exec, sq, step_rad / r)
+                sq = slerp_tuple_xyzw(self._q_exec, sq, step_rad / r)
                 self._ramp_done = False
         self._target_list = s_list
         self._target_q = sq
@@ -692,7 +663,7 @@ class ArmGate(_JointGate):
             self._ramping = False
 
 
-def _pose(pos_m: F64, quat_xyzw: F64) -> tuple[list[float], Quat] | tuple[None, None]:
+def _pose(pos_m: F64, quat_xyzw: F64) -> tuple[list[float], QuatTuple] | tuple[None, None]:
     """Finite position as a list and a unit quaternion (w >= 0), or (None, None)."""
     p = np.asarray(pos_m, dtype=np.float64)
     qa = np.asarray(quat_xyzw, dtype=np.float64)
@@ -703,9 +674,7 @@ def _pose(pos_m: F64, quat_xyzw: F64) -> tuple[list[float], Quat] | tuple[None, 
     n = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
     if not (math.isfinite(x + y + z) and math.isfinite(n) and 0.5 < n < 2.0):
         return None, None
-    if qw < 0.0:
-        n = -n
-    return [x, y, z], (qx / n, qy / n, qz / n, qw / n)
+    return [x, y, z], normalize_tuple_xyzw((qx, qy, qz, qw))
 
 
 class HandPreResult(NamedTuple):

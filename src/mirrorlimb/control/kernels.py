@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
+from mirrorlimb import geometry
 from mirrorlimb.errors import RobotError
 from mirrorlimb.geometry import F64
 
@@ -121,6 +122,17 @@ def _jit(fn: Any) -> Any:
     except RuntimeError as exc:  # no writable cache location: compile per process
         log.info("numba cache unavailable (%s); compiling per process", exc)
         return numba.njit(cache=False, nogil=False)(fn)
+
+
+# The scalar quaternion maths of mirrorlimb.geometry, compiled from that very source: every
+# helper becomes callable from compiled code, and the kernels call the two they need. Numba's
+# disk cache is keyed on each function's own file, so after editing those helpers in
+# geometry.py delete the cached kernels (``__pycache__/kernels.*.nb[ic]``) or they keep the
+# old code.
+for _helper in geometry.SCALAR_HELPERS:
+    numba.extending.register_jitable(_helper)
+_rotvec_t = _jit(geometry.rotvec_from_tuple_xyzw)
+_scaled_matrix_t = _jit(geometry.scaled_matrix_tuple_from_xyzw)
 
 
 @_jit
@@ -741,17 +753,7 @@ def hand_angles(p, quat, a_idx, b_idx, c_idx, out):  # type: ignore[no-untyped-d
         x1 = u2 * v0 - u0 * v2
         x2 = u0 * v1 - u1 * v0
         out[k] = math.atan2(math.sqrt(x0 * x0 + x1 * x1 + x2 * x2), u0 * v0 + u1 * v1 + u2 * v2)
-    x, y, z, w = quat[0], quat[1], quat[2], quat[3]
-    nq = math.sqrt(x * x + y * y + z * z + w * w)
-    if not (nq > 0.0 and math.isfinite(nq)):
-        out[n] = out[n + 1] = out[n + 2] = np.nan
-        return
-    if w < 0.0:
-        nq = -nq
-    x, y, z, w = x / nq, y / nq, z / nq, w / nq
-    s = math.sqrt(x * x + y * y + z * z)
-    f = 2.0 if s < 1e-12 else 2.0 * math.atan2(s, w) / s
-    out[n], out[n + 1], out[n + 2] = x * f, y * f, z * f
+    out[n], out[n + 1], out[n + 2] = _rotvec_t((quat[0], quat[1], quat[2], quat[3]))
 
 
 @_jit
@@ -785,15 +787,17 @@ def retarget_targets(p, quat, scale, R_model_human, p_model_wrist, pinch_thresho
         beta = t * t * (3.0 - 2.0 * t)
     # the wrist's rotation matrix times |quat|^2; A = scale / |quat|^2 R_model_human Rw'
     Rw = np.empty((3, 3))
-    Rw[0, 0] = w * w + x * x - y * y - z * z
-    Rw[0, 1] = 2 * (x * y - z * w)
-    Rw[0, 2] = 2 * (x * z + y * w)
-    Rw[1, 0] = 2 * (x * y + z * w)
-    Rw[1, 1] = w * w - x * x + y * y - z * z
-    Rw[1, 2] = 2 * (y * z - x * w)
-    Rw[2, 0] = 2 * (x * z - y * w)
-    Rw[2, 1] = 2 * (y * z + x * w)
-    Rw[2, 2] = w * w - x * x - y * y + z * z
+    (
+        Rw[0, 0],
+        Rw[0, 1],
+        Rw[0, 2],
+        Rw[1, 0],
+        Rw[1, 1],
+        Rw[1, 2],
+        Rw[2, 0],
+        Rw[2, 1],
+        Rw[2, 2],
+    ) = _scaled_matrix_t((x, y, z, w))
     f = scale / qn
     A = np.empty((3, 3))
     for i in range(3):

@@ -17,13 +17,18 @@ Time comes in as ``t_ns`` (int, monotonic ns); nothing here reads the clock.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from numpy.typing import NDArray
 
 from mirrorlimb.config import GateConfig
-from mirrorlimb.geometry import multiply_tuple_xyzw
+from mirrorlimb.geometry import (
+    QuatTuple,
+    conjugate_tuple_xyzw,
+    multiply_tuple_xyzw,
+    normalize_tuple_xyzw,
+    rotvec_from_unit_tuple_xyzw,
+    tuple_xyzw_from_rotvec,
+)
 
 F64 = NDArray[np.float64]
 
@@ -33,39 +38,6 @@ MIN_DT_S = 1e-4
 MAX_DT_S = 0.1
 #: Initial velocity uncertainty (1 sigma, m/s) after a reset at rest.
 INITIAL_VELOCITY_SIGMA_M_S = 0.1
-
-Quat = tuple[float, float, float, float]
-
-
-_quat_mul = multiply_tuple_xyzw
-
-
-def _quat_exp(rx: float, ry: float, rz: float) -> Quat:
-    """Unit quaternion of the rotation vector (rad)."""
-    angle = math.sqrt(rx * rx + ry * ry + rz * rz)
-    if angle < 1e-9:
-        return (0.5 * rx, 0.5 * ry, 0.5 * rz, 1.0)
-    s = math.sin(0.5 * angle) / angle
-    return (rx * s, ry * s, rz * s, math.cos(0.5 * angle))
-
-
-def _quat_log(q: Quat) -> tuple[float, float, float]:
-    """Rotation vector (rad, angle in [0, pi]) of a unit quaternion."""
-    x, y, z, w = q
-    if w < 0.0:
-        x, y, z, w = -x, -y, -z, -w
-    s = math.sqrt(x * x + y * y + z * z)
-    if s < 1e-12:
-        return (2.0 * x, 2.0 * y, 2.0 * z)
-    k = 2.0 * math.atan2(s, w) / s
-    return (x * k, y * k, z * k)
-
-
-def _quat_normalized(x: float, y: float, z: float, w: float) -> Quat:
-    n = math.sqrt(x * x + y * y + z * z + w * w)
-    if w < 0.0:
-        n = -n
-    return (x / n, y / n, z / n, w / n)
 
 
 class ConstantVelocityKalman:
@@ -175,10 +147,10 @@ class PoseSmoother:
         )
         self.pos_m: F64 = np.zeros(3)
         self.quat_xyzw: F64 = np.array([0.0, 0.0, 0.0, 1.0])
-        self._q: Quat = (0.0, 0.0, 0.0, 1.0)
+        self._q: QuatTuple = (0.0, 0.0, 0.0, 1.0)
         self._w = [0.0, 0.0, 0.0]  # body angular velocity, rad/s
 
-    def reset(self, t_ns: int, pos_m: list[float], quat_xyzw: Quat) -> None:
+    def reset(self, t_ns: int, pos_m: list[float], quat_xyzw: QuatTuple) -> None:
         """Restart at rest at the given pose (``pos_m`` m, unit ``quat_xyzw``)."""
         self._kf.reset(t_ns, pos_m)
         self._q = quat_xyzw
@@ -186,7 +158,7 @@ class PoseSmoother:
         self.pos_m[0], self.pos_m[1], self.pos_m[2] = pos_m[0], pos_m[1], pos_m[2]
         self.quat_xyzw[0], self.quat_xyzw[1], self.quat_xyzw[2], self.quat_xyzw[3] = quat_xyzw
 
-    def step(self, t_ns: int, pos_m: list[float], quat_xyzw: Quat) -> None:
+    def step(self, t_ns: int, pos_m: list[float], quat_xyzw: QuatTuple) -> None:
         """One measurement (``pos_m`` (3,) m, unit ``quat_xyzw``) at ``t_ns``."""
         if not self.enabled:
             self.pos_m[0], self.pos_m[1], self.pos_m[2] = pos_m[0], pos_m[1], pos_m[2]
@@ -197,12 +169,15 @@ class PoseSmoother:
         kf.update_state(pos_m, self.pos_m)
         dt = kf.dt_s
         w = self._w
-        q_pred = _quat_mul(self._q, _quat_exp(w[0] * dt, w[1] * dt, w[2] * dt))
-        qi = q_pred
+        q_pred = multiply_tuple_xyzw(
+            self._q, tuple_xyzw_from_rotvec((w[0] * dt, w[1] * dt, w[2] * dt))
+        )
         # Innovation: body-frame rotation vector from the prediction to the measurement.
-        rx, ry, rz = _quat_log(_quat_mul((-qi[0], -qi[1], -qi[2], qi[3]), quat_xyzw))
-        q_new = _quat_mul(q_pred, _quat_exp(k0 * rx, k0 * ry, k0 * rz))
-        q_new = _quat_normalized(*q_new)
+        rx, ry, rz = rotvec_from_unit_tuple_xyzw(
+            multiply_tuple_xyzw(conjugate_tuple_xyzw(q_pred), quat_xyzw)
+        )
+        q_new = multiply_tuple_xyzw(q_pred, tuple_xyzw_from_rotvec((k0 * rx, k0 * ry, k0 * rz)))
+        q_new = normalize_tuple_xyzw(q_new)
         w[0] += k1 * rx
         w[1] += k1 * ry
         w[2] += k1 * rz

@@ -37,7 +37,15 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mirrorlimb.config import TeleopConfig
-from mirrorlimb.geometry import F64, multiply_tuple_xyzw
+from mirrorlimb.geometry import (
+    F64,
+    conjugate_tuple_xyzw,
+    multiply_tuple_xyzw,
+    normalize_tuple_xyzw,
+    rotvec_from_tuple_xyzw,
+    tuple_xyzw,
+    tuple_xyzw_from_rotvec,
+)
 from mirrorlimb.wire.schema import Hand, Handle
 
 THUMB_TIP = 5
@@ -101,55 +109,12 @@ def _axis(h: Handle, index: int) -> float:
     return float(h.axes[index]) if index < h.axes.size else 0.0
 
 
-# Scalar quaternion helpers (xyzw tuples) for one pose per tick: the same arithmetic, operation
-# for operation, as the single-quaternion paths of mirrorlimb.geometry (so results are
-# bit-identical), without a numpy array per intermediate.
-_Q = tuple[float, float, float, float]
-
-
-_mul = multiply_tuple_xyzw
-
-
-def _conj(q: _Q) -> _Q:
-    """Inverse of a unit quaternion (``rotations.conjugate_xyzw``: x * -1.0, ...)."""
-    return (q[0] * -1.0, q[1] * -1.0, q[2] * -1.0, q[3])
-
-
-def _normalized(q: _Q) -> _Q:
-    """Unit quaternion with w >= 0 (``rotations.normalize_xyzw``)."""
-    x, y, z, w = q
-    n = math.sqrt(x * x + y * y + z * z + w * w)
-    if w < 0.0:
-        n = -n
-    return (x / n, y / n, z / n, w / n)
-
-
-def _from_rotvec(x: float, y: float, z: float) -> _Q:
-    """Quaternion of a rotation vector, rad (``rotations.xyzw_from_rotvec``)."""
-    ang = math.sqrt(x * x + y * y + z * z)
-    k = math.sin(0.5 * ang) / ang if ang > 1e-12 else 0.5
-    return (x * k, y * k, z * k, math.cos(0.5 * ang))
-
-
-def _rotvec(q: _Q) -> tuple[float, float, float]:
-    """Rotation vector of a quaternion, normalised first (``rotations.rotvec_from_xyzw``)."""
-    x, y, z, w = _normalized(q)
-    sn = math.sqrt(x * x + y * y + z * z)
-    k = 2.0 * math.atan2(sn, w) / sn if sn > 1e-12 else 2.0
-    return (x * k, y * k, z * k)
-
-
 def _clip(v: float, lo: float, hi: float) -> float:
     """``np.clip`` of one float (NaN passes through; ties keep ``v``)."""
     if v != v:
         return v
     t = v if v >= lo else lo
     return t if t <= hi else hi
-
-
-def _quat(a: F64) -> _Q:
-    x, y, z, w = a.tolist()
-    return (x, y, z, w)
 
 
 class ArmTeleop:
@@ -284,13 +249,15 @@ class ArmTeleop:
         else:
             # world-frame rotation of the input since engage, applied to the anchored wrist,
             # then the wrist-local fine-tune
-            r_delta = _mul(_quat(in_quat), _conj(_quat(self._anchor_in_quat)))
-            q = _mul(r_delta, _quat(self._anchor_robot_quat))
+            r_delta = multiply_tuple_xyzw(
+                tuple_xyzw(in_quat), conjugate_tuple_xyzw(tuple_xyzw(self._anchor_in_quat))
+            )
+            q = multiply_tuple_xyzw(r_delta, tuple_xyzw(self._anchor_robot_quat))
             fx, fy, fz = self._finetune_rad.tolist()
             if fx or fy or fz:
-                q = _mul(q, _from_rotvec(fx, fy, fz))
+                q = multiply_tuple_xyzw(q, tuple_xyzw_from_rotvec((fx, fy, fz)))
             tq = it.target_quat_xyzw
-            tq[0], tq[1], tq[2], tq[3] = _normalized(q)
+            tq[0], tq[1], tq[2], tq[3] = normalize_tuple_xyzw(q)
         it.has_target = True
 
     def _step_handle(
@@ -341,7 +308,11 @@ class ArmTeleop:
                     stick and not trigger,
                 )
         th = it.theta
-        th[0], th[1], th[2] = _rotvec(_mul(_quat(quat), _conj(_quat(self._anchor_in_quat))))
+        th[0], th[1], th[2] = rotvec_from_tuple_xyzw(
+            multiply_tuple_xyzw(
+                tuple_xyzw(quat), conjugate_tuple_xyzw(tuple_xyzw(self._anchor_in_quat))
+            )
+        )
         th[3] = _value(h, cfg.closure_button)
 
     def _finetune(self, h: Handle) -> None:
@@ -419,5 +390,9 @@ class ArmTeleop:
             it.hand_joints_m = hand.joint_positions
             it.hand_quats_xyzw = hand.joint_orientations_xyzw
         th = it.theta
-        th[0], th[1], th[2] = _rotvec(_mul(_quat(quat), _conj(_quat(self._anchor_in_quat))))
+        th[0], th[1], th[2] = rotvec_from_tuple_xyzw(
+            multiply_tuple_xyzw(
+                tuple_xyzw(quat), conjugate_tuple_xyzw(tuple_xyzw(self._anchor_in_quat))
+            )
+        )
         th[3] = 0.0
