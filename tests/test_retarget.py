@@ -10,8 +10,6 @@ import pytest
 
 from mirrorlimb.config import RetargetConfig
 from mirrorlimb.control.retarget import (
-    INDEX_TIP,
-    THUMB_TIP,
     DexRetargeter,
     GripperMapper,
     make_retargeter,
@@ -21,6 +19,7 @@ from mirrorlimb.errors import RobotError
 from mirrorlimb.geometry import xyzw_from_rotvec
 from mirrorlimb.robots import Robot, load_robot
 from mirrorlimb.synthetic import hand as synthetic_hand
+from mirrorlimb.wire.hand_topology import INDEX_TIP, MIDDLE_TIP, THUMB_TIP, WRIST
 
 SIDES = ("left", "right")
 NO_PINCH = RetargetConfig(pinch_weight=0.0)
@@ -227,7 +226,7 @@ def test_non_finite_input_holds_the_last_output(g1: Robot, side: str) -> None:
     for _ in range(10):
         good = rt.step(pos, quat)
     bad_inputs = []
-    for joint in (1, THUMB_TIP, INDEX_TIP, 15):
+    for joint in (WRIST, THUMB_TIP, INDEX_TIP, MIDDLE_TIP):
         for value in (np.nan, np.inf):
             p = pos.copy()
             p[joint, 1] = value

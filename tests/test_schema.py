@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from mirrorlimb.errors import ProtocolError
-from mirrorlimb.wire import schema
+from mirrorlimb.wire import hand_topology, schema
 
 DOCS = Path(__file__).resolve().parents[1] / "src" / "mirrorlimb" / "schemas"
 HANDLE_SCHEMA = json.loads((DOCS / "handle-frame.schema.json").read_text())
@@ -45,7 +45,7 @@ def handle_payload() -> dict[str, Any]:
 
 
 def hand_payload(webxr: bool = False) -> dict[str, Any]:
-    names = schema.WEBXR_JOINT_NAMES if webxr else schema.OPENXR_JOINT_NAMES
+    names = schema.WEBXR_JOINT_NAMES if webxr else hand_topology.OPENXR_JOINT_NAMES
     joints = [
         {"name": n, "position": [0.01 * i, 1.0, -0.3], "orientation": [0.0, 0.0, 0.0, 1.0]}
         for i, n in enumerate(names)
@@ -94,14 +94,14 @@ def test_hand_decodes_to_26_openxr_joints(webxr: bool) -> None:
     assert h.joint_orientations_xyzw.shape == (26, 4)
     out = schema.encode_hand_frame(f)
     jsonschema.validate(out, HAND_SCHEMA)
-    assert [j["name"] for j in out["data"][0]["joints"]] == list(schema.OPENXR_JOINT_NAMES)
+    assert [j["name"] for j in out["data"][0]["joints"]] == list(hand_topology.OPENXR_JOINT_NAMES)
 
 
 def test_webxr_palm_is_middle_metacarpal_midpoint() -> None:
     f = schema.decode_hand_frame(hand_payload(webxr=True))
     h = f.data[0]
     # WebXR joint k sits at x = 0.01 k; middle metacarpal is WebXR 10, proximal 11.
-    assert h.joint_positions[schema.PALM][0] == pytest.approx(0.105)
+    assert h.joint_positions[hand_topology.PALM][0] == pytest.approx(0.105)
     # and every other joint shifted by one index (WebXR i == OpenXR i + 1)
     np.testing.assert_allclose(h.joint_positions[1:, 0], 0.01 * np.arange(25))
 

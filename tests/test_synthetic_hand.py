@@ -25,7 +25,7 @@ from mirrorlimb.synthetic.hand import (
 )
 from mirrorlimb.transport.udp import UdpHandReceiver
 from mirrorlimb.wire import frames
-from mirrorlimb.wire.schema import PALM, WRIST
+from mirrorlimb.wire.hand_topology import PALM, WRIST
 
 SIDES = ("left", "right")
 

@@ -20,7 +20,8 @@ from mirrorlimb.synthetic.hand import PRESETS, hand_joints
 from mirrorlimb.transport.udp import UdpHandReceiver
 from mirrorlimb.wire import frames
 from mirrorlimb.wire import hand_packet as hp
-from mirrorlimb.wire.schema import WRIST, Hand
+from mirrorlimb.wire.hand_topology import WRIST
+from mirrorlimb.wire.schema import Hand
 
 TOKEN = "udp-test-token"
 KEY = hp.derive_key(TOKEN)

@@ -21,7 +21,8 @@ from mirrorlimb.inputs.hub import InputHub
 from mirrorlimb.inputs.webxr import ingest_payload
 from mirrorlimb.transport import tls
 from mirrorlimb.transport.web import WebServer
-from mirrorlimb.wire.schema import OPENXR_JOINT_NAMES, WEBXR_JOINT_NAMES
+from mirrorlimb.wire.hand_topology import OPENXR_JOINT_NAMES
+from mirrorlimb.wire.schema import WEBXR_JOINT_NAMES
 
 TOKEN = "test-token-0123456789"
 IDENTITY = [0.0, 0.0, 0.0, 1.0]

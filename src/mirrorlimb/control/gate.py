@@ -60,6 +60,7 @@ from mirrorlimb.geometry import (
     slerp_tuple_xyzw,
     tuple_xyzw,
 )
+from mirrorlimb.wire.hand_topology import FINGER_CHAINS, NUM_FLEXION_ANGLES, NUM_JOINTS
 
 F64 = NDArray[np.float64]
 
@@ -129,17 +130,6 @@ def paper_e_t(
 # ---------------------------------------------------------------------------------------------
 # operator angles (theta)
 
-#: OpenXR joint indices of each finger chain, from the wrist to the tip.
-_WRIST = 1
-FINGER_CHAINS: tuple[tuple[int, ...], ...] = (
-    (_WRIST, 2, 3, 4, 5),  # thumb: metacarpal, proximal, distal, tip
-    (_WRIST, 6, 7, 8, 9, 10),  # index
-    (_WRIST, 11, 12, 13, 14, 15),  # middle
-    (_WRIST, 16, 17, 18, 19, 20),  # ring
-    (_WRIST, 21, 22, 23, 24, 25),  # little
-)
-#: Flexion angles per hand: 3 for the thumb, 4 per other finger.
-NUM_FLEXION_ANGLES = sum(len(c) - 2 for c in FINGER_CHAINS)
 #: ``hand_theta`` length: flexion angles + the wrist's rotation vector.
 NUM_HAND_THETA = NUM_FLEXION_ANGLES + 3
 
@@ -158,7 +148,7 @@ def hand_theta(joint_positions_m: F64, wrist_quat_xyzw: F64, out: F64 | None = N
     """
     p = np.ascontiguousarray(joint_positions_m, dtype=np.float64)
     quat = np.ascontiguousarray(wrist_quat_xyzw, dtype=np.float64)
-    if p.shape != (26, 3) or quat.shape != (4,):
+    if p.shape != (NUM_JOINTS, 3) or quat.shape != (4,):
         raise ValueError(
             f"need (26, 3) joint positions and a (4,) quaternion, got {p.shape}, {quat.shape}"
         )
@@ -699,7 +689,8 @@ class HandGate(_JointGate):
         self._theta_in = np.zeros(n_theta)
         self._hold = HandPreResult(False, None)
         self._solve = HandPreResult(True, None)
-        hand_theta(np.zeros((26, 3)), np.array([0.0, 0.0, 0.0, 1.0]))  # compile now, not in a tick
+        # compile now, not in a tick
+        hand_theta(np.zeros((NUM_JOINTS, 3)), np.array([0.0, 0.0, 0.0, 1.0]))
 
     def reset(self, theta: F64, phi: F64) -> None:
         """Engage: the robot hand is at ``phi`` (n_phi,) rad; the next sample re-anchors."""

@@ -757,25 +757,31 @@ def hand_angles(p, quat, a_idx, b_idx, c_idx, out):  # type: ignore[no-untyped-d
 
 
 @_jit
-def retarget_targets(p, quat, scale, R_model_human, p_model_wrist, pinch_threshold, targets):  # type: ignore[no-untyped-def]
+def retarget_targets(  # type: ignore[no-untyped-def]
+    p, quat, wrist_and_tips, scale, R_model_human, p_model_wrist, pinch_threshold, targets
+):
     """The robot tip targets of a human hand, and the pinch blend (``DexRetargeter.step``).
 
     ``p`` (26, 3) OpenXR joint positions, ``quat`` (4,) the wrist orientation xyzw (any norm),
-    both in the robot frame. ``targets`` (3, 3) gets the thumb, index and middle tips relative
-    to the wrist, in the wrist's frame, scaled by ``scale`` and mapped by ``R_model_human`` and
-    ``p_model_wrist`` into the hand model's frame. Returns the pinch blend 0..1 (0 at or above
-    ``pinch_threshold`` of thumb-index distance, 1 at or below half of it, smoothstep between),
-    or -1 when the wrist orientation or a tip is not finite or the quaternion is ~0.
+    both in the robot frame. ``wrist_and_tips`` (1 + k,) ints: the rows of ``p`` of the wrist
+    and of the k tips (thumb, index, ...; the first two make the pinch). ``targets`` (k, 3) gets
+    the tips relative to the wrist, in the wrist's frame, scaled by ``scale`` and mapped by
+    ``R_model_human`` and ``p_model_wrist`` into the hand model's frame. Returns the pinch blend
+    0..1 (0 at or above ``pinch_threshold`` of thumb-index distance, 1 at or below half of it,
+    smoothstep between), or -1 when the wrist orientation or a tip is not finite or the
+    quaternion is ~0.
     """
     x, y, z, w = quat[0], quat[1], quat[2], quat[3]
     qn = x * x + y * y + z * z + w * w
     if not (math.isfinite(qn) and qn > 1e-6):
         return -1.0
-    d = np.empty((3, 3))
-    for k in range(3):
-        tip = 5 + 5 * k  # thumb, index, middle tips
+    nt = wrist_and_tips.shape[0] - 1
+    wrist = wrist_and_tips[0]
+    d = np.empty((nt, 3))
+    for k in range(nt):
+        tip = wrist_and_tips[1 + k]
         for i in range(3):
-            v = p[tip, i] - p[1, i]
+            v = p[tip, i] - p[wrist, i]
             if not math.isfinite(v):
                 return -1.0
             d[k, i] = v
@@ -807,7 +813,7 @@ def retarget_targets(p, quat, scale, R_model_human, p_model_wrist, pinch_thresho
                 + R_model_human[i, 1] * Rw[j, 1]
                 + R_model_human[i, 2] * Rw[j, 2]
             )
-    for k in range(3):
+    for k in range(nt):
         for i in range(3):
             targets[k, i] = (
                 A[i, 0] * d[k, 0] + A[i, 1] * d[k, 1] + A[i, 2] * d[k, 2] + p_model_wrist[i]

@@ -34,7 +34,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from mirrorlimb.config import Config
-from mirrorlimb.control.gate import ArmGate, GateDecision, HandGate, hand_theta
+from mirrorlimb.control.gate import NUM_HAND_THETA, ArmGate, GateDecision, HandGate, hand_theta
 from mirrorlimb.control.ik import ArmIK, ArmTarget, IkResult
 from mirrorlimb.control.records import (
     CommandRecord,
@@ -51,11 +51,11 @@ from mirrorlimb.geometry import F64
 from mirrorlimb.inputs.hub import InputHub, Sample, SlotSnapshot
 from mirrorlimb.robots import Robot
 from mirrorlimb.sim.simulation import Sim
+from mirrorlimb.wire.hand_topology import WRIST
 from mirrorlimb.wire.schema import HandFrame, HandleFrame
 
 STAGES = ("teleop", "gate", "ik", "retarget", "physics", "record")
 N_ARM_THETA = 4
-N_HAND_THETA = 22
 
 
 class RecorderLike(Protocol):
@@ -106,7 +106,7 @@ class _Hand:
     idx: np.ndarray
     mapper: DexRetargeter | GripperMapper
     gate: HandGate
-    theta: F64 = field(default_factory=lambda: np.zeros(N_HAND_THETA))
+    theta: F64 = field(default_factory=lambda: np.zeros(NUM_HAND_THETA))
     engaged: bool = False
     closure: float = 0.0
 
@@ -166,7 +166,7 @@ class Pipeline:
                 hspec.name,
                 hidx,
                 make_retargeter(robot.pin_model, hspec, cfg.retarget),
-                HandGate(cfg.gate, N_HAND_THETA, len(hidx), self.stale_ns),
+                HandGate(cfg.gate, NUM_HAND_THETA, len(hidx), self.stale_ns),
             )
         self._snap = SlotSnapshot()
         self._engage_requests: deque[tuple[str, bool]] = deque()
@@ -408,7 +408,7 @@ class Pipeline:
         if not intent.fresh:
             info.hand_decisions[h.side] = h.gate.tick_without_input(t_ns)
             return
-        hand_theta(joints, quats[1], out=h.theta)
+        hand_theta(joints, quats[WRIST], out=h.theta)
         pre = h.gate.pre(t_ns, h.theta)
         if not pre.solve:
             info.hand_decisions[h.side] = pre.decision

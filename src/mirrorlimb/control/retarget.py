@@ -33,12 +33,26 @@ from typing import NamedTuple
 
 import numpy as np
 import pinocchio as pin
+from numpy.typing import NDArray
 
 from mirrorlimb.config import RetargetConfig
 from mirrorlimb.control import kernels as kernel
 from mirrorlimb.errors import RobotError
 from mirrorlimb.geometry import F64, matrix_from_xyzw, xyzw_from_matrix
 from mirrorlimb.robots.spec import HandSpec
+from mirrorlimb.wire.hand_topology import (
+    INDEX_CHAIN,
+    INDEX_TIP,
+    LITTLE_CHAIN,
+    MIDDLE_CHAIN,
+    MIDDLE_TIP,
+    NUM_JOINTS,
+    PALM,
+    RING_CHAIN,
+    THUMB_CHAIN,
+    THUMB_TIP,
+    WRIST,
+)
 
 log = logging.getLogger(__name__)
 
@@ -48,21 +62,13 @@ _update_frame = pin.updateFramePlacement
 _frame_jacobian = pin.getFrameJacobian
 _LWA = pin.LOCAL_WORLD_ALIGNED
 
-# OpenXR XrHandJointEXT indices.
-PALM = 0
-WRIST = 1
-THUMB_CHAIN = (1, 2, 3, 4, 5)  # wrist, metacarpal, proximal, distal, tip
-INDEX_CHAIN = (1, 6, 7, 8, 9, 10)  # wrist, metacarpal, proximal, intermediate, distal, tip
-MIDDLE_CHAIN = (1, 11, 12, 13, 14, 15)
-RING_CHAIN = (1, 16, 17, 18, 19, 20)
-LITTLE_CHAIN = (1, 21, 22, 23, 24, 25)
-THUMB_TIP = 5
-INDEX_TIP = 10
-MIDDLE_TIP = 15
-N_JOINTS = 26
-
+#: The human fingers whose tips are retargeted, and their chains (wrist to tip).
 FINGERS = ("thumb", "index", "middle")
 _HUMAN_CHAINS = (THUMB_CHAIN, INDEX_CHAIN, MIDDLE_CHAIN)
+#: What :func:`~mirrorlimb.control.kernels.retarget_targets` reads: the wrist, then the tips.
+_WRIST_AND_TIPS: NDArray[np.int64] = np.array(
+    [WRIST, THUMB_TIP, INDEX_TIP, MIDDLE_TIP], dtype=np.int64
+)
 
 # Wrist-to-tip bone path lengths of an average adult hand (thumb, index, middle), metres. Used
 # for the scale until an operator is calibrated.
@@ -288,8 +294,9 @@ class DexRetargeter:
         # Compile (or load) the kernel for exactly these argument types now, not in a tick.
         q0 = self._q.copy()
         _retarget_targets(
-            np.zeros((N_JOINTS, 3)),
+            np.zeros((NUM_JOINTS, 3)),
             np.array([0.0, 0.0, 0.0, 1.0]),
+            _WRIST_AND_TIPS,
             self.scale,
             self._R_model_human,
             self._p_model_wrist,
@@ -420,7 +427,7 @@ class DexRetargeter:
         The result is clipped to [0.2, 5].
         """
         p = np.asarray(open_hand_positions_m, dtype=np.float64)
-        if p.shape != (N_JOINTS, 3) or not np.all(np.isfinite(p)):
+        if p.shape != (NUM_JOINTS, 3) or not np.all(np.isfinite(p)):
             log.warning("calibrate: need finite (26, 3) joint positions; scale unchanged")
             return self.scale
         human = sum(
@@ -461,7 +468,7 @@ class DexRetargeter:
         counts ``held_count``. Raises ``ValueError`` on wrong shapes (a caller bug).
         """
         p = joint_positions_m
-        if p.shape != (N_JOINTS, 3) or joint_orientations_xyzw.shape != (N_JOINTS, 4):
+        if p.shape != (NUM_JOINTS, 3) or joint_orientations_xyzw.shape != (NUM_JOINTS, 4):
             raise ValueError(
                 f"hand joints must be (26, 3) positions and (26, 4) quaternions, got "
                 f"{p.shape} and {joint_orientations_xyzw.shape}"
@@ -472,6 +479,7 @@ class DexRetargeter:
             _retarget_targets(
                 _as_c(p),
                 _as_c(joint_orientations_xyzw[WRIST]),
+                _WRIST_AND_TIPS,
                 self.scale,
                 self._R_model_human,
                 self._p_model_wrist,
@@ -721,7 +729,7 @@ def synthesize_human_hand(
     """
     R_wh = retargeter.R_wrist_human
     chains = [(c @ R_wh) / scale for c in retargeter.chain_points_wrist_m(q_rad)]  # human frame
-    h = np.zeros((N_JOINTS, 3))
+    h = np.zeros((NUM_JOINTS, 3))
     thumb, index, middle = chains
     h[list(THUMB_CHAIN)] = _resample(thumb, len(THUMB_CHAIN))
     h[list(INDEX_CHAIN)] = _resample(index, len(INDEX_CHAIN))
@@ -733,7 +741,7 @@ def synthesize_human_hand(
     h[PALM] = 0.5 * (h[WRIST] + h[MIDDLE_CHAIN[2]])
     R_world_hw = matrix_from_xyzw(np.asarray(quat_world_wrist_xyzw, dtype=np.float64))
     pos = h @ R_world_hw.T + np.asarray(pos_world_wrist_m, dtype=np.float64)
-    quat = np.tile(xyzw_from_matrix(R_world_hw), (N_JOINTS, 1))
+    quat = np.tile(xyzw_from_matrix(R_world_hw), (NUM_JOINTS, 1))
     return pos, quat
 
 

@@ -46,11 +46,9 @@ from mirrorlimb.geometry import (
     tuple_xyzw,
     tuple_xyzw_from_rotvec,
 )
+from mirrorlimb.wire.hand_topology import LITTLE_TIP, THUMB_TIP
 from mirrorlimb.wire.schema import Hand, Handle
 
-THUMB_TIP = 5
-INDEX_TIP = 10
-LITTLE_TIP = 25
 AXIS_STICK_X = 2
 AXIS_STICK_Y = 3
 

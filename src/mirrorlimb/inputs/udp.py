@@ -39,7 +39,8 @@ from mirrorlimb.wire.hand_packet import (
     decode_packet,
     derive_key,
 )
-from mirrorlimb.wire.schema import HANDEDNESS, NUM_JOINTS, WRIST, Hand, Pose
+from mirrorlimb.wire.hand_topology import NUM_JOINTS, WRIST
+from mirrorlimb.wire.schema import HANDEDNESS, Hand, Pose
 
 log = logging.getLogger(__name__)
 

@@ -33,15 +33,22 @@ from numpy.typing import NDArray
 
 from mirrorlimb.geometry import F64, matrix_from_xyzw, xyzw_from_matrix
 from mirrorlimb.wire import frames, hand_packet
-from mirrorlimb.wire.schema import NUM_JOINTS, OPENXR_JOINT_NAMES, PALM, WRIST
+from mirrorlimb.wire.hand_topology import (
+    FINGER_CHAINS,
+    FINGER_TIPS,
+    FINGERS,
+    NUM_JOINTS,
+    OPENXR_JOINT_NAMES,
+    PALM,
+    WRIST,
+)
 
 log = logging.getLogger(__name__)
 
-FINGERS = ("thumb", "index", "middle", "ring", "little")
 #: OpenXR index of each finger's first joint (metacarpal); the thumb has 4 joints, others 5.
-FINGER_FIRST_JOINT = {"thumb": 2, "index": 6, "middle": 11, "ring": 16, "little": 21}
+FINGER_FIRST_JOINT = {f: chain[1] for f, chain in zip(FINGERS, FINGER_CHAINS, strict=True)}
 #: OpenXR indices of the five fingertips, thumb first.
-TIP_JOINTS: tuple[int, ...] = (5, 10, 15, 20, 25)
+TIP_JOINTS: tuple[int, ...] = FINGER_TIPS
 
 # Right-hand geometry in the wrist frame (m). Finger metacarpal bases (the OpenXR *Metacarpal*
 # joints, near the carpals) and knuckles (the *Proximal* joints); the metacarpal bone joins them.

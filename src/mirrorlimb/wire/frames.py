@@ -24,7 +24,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from mirrorlimb.geometry import F64
-from mirrorlimb.wire.schema import WRIST, Hand, HandFrame, Handle, HandleFrame, Pose
+from mirrorlimb.wire.hand_topology import WRIST
+from mirrorlimb.wire.schema import Hand, HandFrame, Handle, HandleFrame, Pose
 
 #: ``p_robot = R_ROBOT_FROM_WEBXR @ p_webxr``: robot (x, y, z) = webxr (-z, -x, y). det +1.
 R_ROBOT_FROM_WEBXR: F64 = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])

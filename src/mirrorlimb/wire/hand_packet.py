@@ -39,7 +39,8 @@ from numpy.typing import NDArray
 
 from mirrorlimb.errors import ConfigError, ProtocolError
 from mirrorlimb.wire import frames
-from mirrorlimb.wire.schema import MAX_COORD_M, NUM_JOINTS, QUAT_NORM_TOLERANCE, WRIST
+from mirrorlimb.wire.hand_topology import NUM_JOINTS, WRIST
+from mirrorlimb.wire.schema import MAX_COORD_M, QUAT_NORM_TOLERANCE
 
 MAGIC = b"MLHP"
 VERSION = 1

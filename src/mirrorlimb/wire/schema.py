@@ -28,16 +28,12 @@ import orjson
 
 from mirrorlimb.errors import ProtocolError
 from mirrorlimb.geometry import F64
-
-#: OpenXR XrHandJointEXT order (26 joints).
-OPENXR_JOINT_NAMES: tuple[str, ...] = (
-    "Palm", "Wrist",
-    "ThumbMetacarpal", "ThumbProximal", "ThumbDistal", "ThumbTip",
-    "IndexMetacarpal", "IndexProximal", "IndexIntermediate", "IndexDistal", "IndexTip",
-    "MiddleMetacarpal", "MiddleProximal", "MiddleIntermediate", "MiddleDistal", "MiddleTip",
-    "RingMetacarpal", "RingProximal", "RingIntermediate", "RingDistal", "RingTip",
-    "LittleMetacarpal", "LittleProximal", "LittleIntermediate", "LittleDistal", "LittleTip",
-)  # fmt: skip
+from mirrorlimb.wire.hand_topology import (
+    MIDDLE_METACARPAL,
+    MIDDLE_PROXIMAL,
+    NUM_JOINTS,
+    OPENXR_JOINT_NAMES,
+)
 
 #: WebXR XRHand joint order (25 joints); WebXR index i is OpenXR index i + 1.
 WEBXR_JOINT_NAMES: tuple[str, ...] = (
@@ -51,11 +47,6 @@ WEBXR_JOINT_NAMES: tuple[str, ...] = (
     ),
 )  # fmt: skip
 
-NUM_JOINTS = 26
-WRIST = 1
-PALM = 0
-MIDDLE_METACARPAL = 11
-MIDDLE_PROXIMAL = 12
 HANDEDNESS = ("left", "right")
 QUAT_NORM_TOLERANCE = 0.02  # wire quaternions are rounded to 3 decimals: |q| error <= ~0.001
 MAX_PROFILES = 16
