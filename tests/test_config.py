@@ -90,3 +90,26 @@ def test_every_numeric_field_has_a_range() -> None:
             assert f.metadata.get("doc") or dataclasses.is_dataclass(v), f.name
 
     walk(config.load())
+
+
+@pytest.mark.parametrize(("value", "weight"), [(True, 0.0), (False, 0.3)])
+def test_old_ik_position_only_is_read_as_orientation_weight(
+    value: bool, weight: float, caplog: pytest.LogCaptureFixture
+) -> None:
+    # files (and recorded episodes) from before position_only lived only in [teleop]
+    cfg = config.from_dict({"ik": {"position_only": value}, "teleop": {"position_only": False}})
+    assert cfg.ik.orientation_weight == weight
+    assert not hasattr(cfg.ik, "position_only")
+    assert "ik.orientation_weight = 0" in caplog.text
+    with pytest.raises(ConfigError, match=r"ik\.orientation_weight = 0"):
+        config.from_dict({"ik": {"position_only": "yes"}})
+
+
+def test_position_only_is_one_field() -> None:
+    data = config.to_dict(config.Config())
+    owners = [
+        f"{name}.position_only"
+        for name, section in data.items()
+        if isinstance(section, dict) and "position_only" in section
+    ]
+    assert owners == ["teleop.position_only"]

@@ -314,7 +314,7 @@ def test_wrong_inputs_raise(robot: Robot, ik: ArmIK) -> None:
 
 
 def test_position_only_ignores_orientation(robot: Robot) -> None:
-    ik = ArmIK(robot.model, robot.arms, IkConfig(position_only=True))
+    ik = ArmIK(robot.model, robot.arms, IkConfig(orientation_weight=0.0))
     rng = np.random.default_rng(19)
     q_t = robot.random_q(rng, margin=0.15)
     pos = robot.fk(q_t, "right").pos_m

@@ -13,6 +13,7 @@ Sections belong to stages: ``server`` (HTTPS/Socket.IO), ``udp`` (hand stream), 
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import tomllib
 import typing
@@ -22,6 +23,8 @@ from pathlib import Path
 from typing import Any
 
 from mirrorlimb.errors import ConfigError
+
+log = logging.getLogger(__name__)
 
 
 def _f(
@@ -140,7 +143,11 @@ class TeleopConfig:
         doc="input of the right arm; auto = controller when one is tracked, else the hand",
     )
     motion_scale: float = _f(1.0, lo=0.05, hi=10.0, doc="robot motion per metre of hand motion")
-    position_only: bool = _f(False, doc="ignore input orientation (3-D IK)")
+    position_only: bool = _f(
+        False,
+        doc="ignore the input's orientation: the wrist keeps its orientation from the engage "
+        "point (for IK that ignores orientation altogether: ik.orientation_weight = 0)",
+    )
     engage_button: int = _f(1, lo=0, hi=15, doc="xr-standard button held to engage (1 squeeze)")
     engage_threshold: float = _f(0.5, lo=0.05, hi=1.0, doc="button value that counts as held")
     closure_button: int = _f(0, lo=0, hi=15, doc="analog button driving hand closure (0 trigger)")
@@ -221,9 +228,11 @@ class IkConfig:
     """Arm inverse kinematics."""
 
     orientation_weight: float = _f(
-        0.3, lo=0.0, hi=100.0, doc="metres of position error worth one radian"
+        0.3,
+        lo=0.0,
+        hi=100.0,
+        doc="metres of position error worth one radian; 0 solves for position only",
     )
-    position_only: bool = _f(False, doc="solve for position only")
     max_iterations: int = _f(20, lo=1, hi=1000, doc="iterations per arm per tick")
     damping: float = _f(
         1e-6, lo=1e-12, hi=10.0, doc="base damping (m^2); the squared error is added to it"
@@ -393,9 +402,37 @@ def _build(cls: type[Any], data: Mapping[str, Any], prefix: str) -> Any:
     return cls(**kwargs)
 
 
+def _upgrade(data: Mapping[str, Any]) -> Mapping[str, Any]:
+    """Read keys of older files (and recorded episodes) that have moved, with a warning.
+
+    ``ik.position_only`` duplicated ``ik.orientation_weight = 0`` (what it did) next to
+    ``teleop.position_only`` (which keeps the wrist's orientation): ``true`` becomes
+    ``ik.orientation_weight = 0``, ``false`` is dropped.
+    """
+    ik = data.get("ik")
+    if not (isinstance(ik, Mapping) and "position_only" in ik):
+        return data
+    value = ik["position_only"]
+    if not isinstance(value, bool):
+        raise ConfigError(
+            f"ik.position_only must be true or false, got {value!r}; it is replaced by "
+            "ik.orientation_weight = 0 (position-only IK)"
+        )
+    ik = {k: v for k, v in ik.items() if k != "position_only"}
+    if value:
+        ik["orientation_weight"] = 0.0
+    log.warning(
+        "config: ik.position_only is replaced by ik.orientation_weight = 0 (position-only IK); "
+        "read ik.position_only = %s as %s",
+        str(value).lower(),
+        "ik.orientation_weight = 0" if value else "the default",
+    )
+    return {**data, "ik": ik}
+
+
 def from_dict(data: Mapping[str, Any]) -> Config:
     """Build and validate a :class:`Config` from a nested mapping (as TOML gives)."""
-    cfg: Config = _build(Config, data, "")
+    cfg: Config = _build(Config, _upgrade(data), "")
     validate(cfg)
     return cfg
 

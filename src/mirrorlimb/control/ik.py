@@ -215,7 +215,7 @@ class ArmIK:
                 oMf = pin.updateFramePlacement(model, self.data, arm.frame_id)
                 arm.lib_p[k] = oMf.translation
                 arm.lib_R[k] = oMf.rotation
-        self._w_rot = 0.0 if cfg.position_only else float(cfg.orientation_weight)
+        self._w_rot = float(cfg.orientation_weight)  # 0: position only
         self._posture_weight = float(cfg.posture_weight)
         self._damping = float(cfg.damping)
         self._max_step = float(cfg.max_step_rad)
