@@ -256,7 +256,7 @@ def main() -> int:
         "dex_retargeting": dex_retargeting_status(),
     }
     for hand in robot.hands:
-        if hand.kind != "dex3":
+        if hand.kind != "fingertips":
             continue
         rng = np.random.default_rng(0 if hand.name == "left" else 1)
         rt = DexRetargeter(robot.pin_model, hand, cfg)

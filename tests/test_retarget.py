@@ -12,6 +12,7 @@ from mirrorlimb.config import RetargetConfig
 from mirrorlimb.control.retarget import (
     DexRetargeter,
     GripperMapper,
+    HandMapper,
     make_retargeter,
     synthesize_human_hand,
 )
@@ -312,6 +313,29 @@ def test_gripper_mapping_is_monotonic_and_clipped(panda: Robot) -> None:
     bad[THUMB_TIP] = np.nan
     np.testing.assert_allclose(gm.from_pinch(bad), last)
     np.testing.assert_allclose(gm.closure(float("nan")), last)
+
+
+def test_both_mappers_drive_the_pipeline_the_same_way(g1: Robot, panda: Robot) -> None:
+    # the HandMapper protocol: the pipeline calls these and nothing kind-specific
+    for robot, side in ((g1, "left"), (panda, "right")):
+        hand = robot.hand(side)
+        assert hand is not None
+        mapper: HandMapper = make_retargeter(robot.pin_model, hand, RetargetConfig())
+        n = len(hand.joint_names)
+        assert mapper.open_q_rad.shape == mapper.closed_q_rad.shape == (n,)
+        np.testing.assert_allclose(mapper.closure(0.0), mapper.open_q_rad)
+        np.testing.assert_allclose(mapper.closure(1.0), mapper.closed_q_rad, atol=1e-12)
+        pos, quat = gripper_hand_with_gap(0.03)
+        q = mapper.retarget(pos, quat, mapper.open_q_rad.copy())
+        assert q.shape == (n,) and np.all(np.isfinite(q))
+    gripper = panda.hand("right")
+    assert gripper is not None
+    gm = make_retargeter(panda.pin_model, gripper, RetargetConfig())
+    assert isinstance(gm, GripperMapper)
+    pos, quat = gripper_hand_with_gap(0.05)
+    np.testing.assert_array_equal(gm.retarget(pos, quat, gm.open_q_rad), gm.from_pinch(pos))
+    with pytest.raises(ValueError, match="'dex3' is now 'fingertips'"):
+        dataclasses.replace(gripper, kind="dex3")
 
 
 def test_make_retargeter_and_bad_specs(g1: Robot, panda: Robot) -> None:

@@ -46,7 +46,7 @@ def test_cli_robots_lists_both(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["robots"]) == 0
     out = capsys.readouterr().out
     assert "g1_dex:" in out and "panda:" in out
-    assert "left dex3 (7 DoF)" in out and "right gripper (2 DoF)" in out
+    assert "left fingertips (7 DoF)" in out and "right gripper (2 DoF)" in out
 
 
 def test_g1_joint_order_is_the_reduced_pinocchio_order(
@@ -59,7 +59,7 @@ def test_g1_joint_order_is_the_reduced_pinocchio_order(
     assert not any("hip" in n or "knee" in n or "waist" in n for n in r.joint_names)
     for side in ("left", "right"):
         arm, hand = r.arm(side), r.hand(side)
-        assert hand is not None and hand.kind == "dex3"
+        assert hand is not None and hand.kind == "fingertips"
         assert len(arm.joint_names) == 7 and len(hand.joint_names) == 7
         assert [r.joint_names[i] for i in r.indices(arm.joint_names)] == list(arm.joint_names)
     assert np.all(r.q_lower_rad <= r.q_home_rad) and np.all(r.q_home_rad <= r.q_upper_rad)
@@ -281,3 +281,17 @@ def test_scene_fragment_names_are_kept_and_checked(
     )
     with pytest.raises(RobotError, match="actuators"):
         build_mjmodel(load_robot_dir(folder))
+
+
+def test_old_hand_kind_dex3_is_read_as_fingertips(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    text = (robots.robot_folder("g1_dex") / "robot.toml").read_text(encoding="utf-8")
+    assert 'kind = "fingertips"' in text
+    (tmp_path / "robot.toml").write_text(text.replace('"fingertips"', '"dex3"'), encoding="utf-8")
+    d = robots.parse_robot_toml("g1_dex", tmp_path)
+    assert [h.kind for h in d.hands] == ["fingertips", "fingertips"]
+    assert "'dex3' is deprecated: it is now 'fingertips'" in caplog.text
+    (tmp_path / "robot.toml").write_text(text.replace('"fingertips"', '"dex5"'), encoding="utf-8")
+    with pytest.raises(RobotError, match="kind 'dex5' must be one of"):
+        robots.parse_robot_toml("g1_dex", tmp_path)

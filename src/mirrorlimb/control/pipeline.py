@@ -45,7 +45,7 @@ from mirrorlimb.control.records import (
     TargetRecord,
     TransformsRecord,
 )
-from mirrorlimb.control.retarget import DexRetargeter, GripperMapper, make_retargeter
+from mirrorlimb.control.retarget import HandMapper, make_retargeter
 from mirrorlimb.control.teleop import ArmIntent, ArmTeleop, Event, Source
 from mirrorlimb.geometry import F64
 from mirrorlimb.inputs.hub import InputHub, Sample, SlotSnapshot
@@ -104,7 +104,7 @@ class _Arm:
 class _Hand:
     side: str
     idx: np.ndarray
-    mapper: DexRetargeter | GripperMapper
+    mapper: HandMapper
     gate: HandGate
     theta: F64 = field(default_factory=lambda: np.zeros(NUM_HAND_THETA))
     engaged: bool = False
@@ -196,11 +196,7 @@ class Pipeline:
         if h is None:
             return 0.0
         q = self.sim.q_rad(self._q_meas)[h.idx]
-        mapper = h.mapper
-        if isinstance(mapper, DexRetargeter):
-            lo, hi = mapper.open_q_rad, mapper.closed_q_rad
-        else:
-            lo, hi = mapper.closure(0.0), mapper.closure(1.0)
+        lo, hi = h.mapper.open_q_rad, h.mapper.closed_q_rad
         span = hi - lo
         mask = np.abs(span) > 1e-9
         if not np.any(mask):
@@ -413,10 +409,7 @@ class Pipeline:
         if not pre.solve:
             info.hand_decisions[h.side] = pre.decision
             return
-        if isinstance(mapper, DexRetargeter):
-            q = mapper.step(joints, quats, self.q_des[h.idx]).q_rad
-        else:
-            q = mapper.from_pinch(joints)
+        q = mapper.retarget(joints, quats, self.q_des[h.idx])
         decision = h.gate.post(t_ns, q)
         info.hand_decisions[h.side] = decision
         if decision.execute:

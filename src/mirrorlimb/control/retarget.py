@@ -1,8 +1,9 @@
 """Hand retargeting: a tracked human hand (26 OpenXR joints) -> robot hand joint angles.
 
-Two kinds of end effector, chosen by :class:`~mirrorlimb.robots.spec.HandSpec` ``kind``:
+Two kinds of end effector, chosen by :class:`~mirrorlimb.robots.spec.HandSpec` ``kind``; both
+are :class:`HandMapper` s (what the pipeline drives), made by :func:`make_retargeter`:
 
-``"dex3"`` (:class:`DexRetargeter`)
+``"fingertips"`` (:class:`DexRetargeter`)
     Fingertip-vector optimisation. The human thumb, index and middle tips are taken relative to
     the human wrist, expressed in the wrist's own frame (so arm motion does not matter), scaled
     to the robot hand and rotated into the robot's wrist frame. A few projected
@@ -29,7 +30,7 @@ from __future__ import annotations
 
 import logging
 import math
-from typing import NamedTuple
+from typing import NamedTuple, Protocol
 
 import numpy as np
 import pinocchio as pin
@@ -80,6 +81,36 @@ _RESTART_PAUSE_MAX = 512
 _EXTRAPOLATE_MAX_RAD = 0.3  # larger frame-to-frame changes are not extrapolated
 _SCALE_MIN = 0.2
 _SCALE_MAX = 5.0
+
+
+class HandMapper(Protocol):
+    """One robot hand driven from the operator: what the control pipeline calls.
+
+    Joint vectors are (n,) in ``HandSpec.joint_names`` order, in each joint's unit (rad or m).
+    """
+
+    @property
+    def open_q_rad(self) -> F64:
+        """Joints at closure 0 (the hand open)."""
+        ...
+
+    @property
+    def closed_q_rad(self) -> F64:
+        """Joints at closure 1 (the hand closed)."""
+        ...
+
+    def closure(self, value: float) -> F64:
+        """Joint targets for a scalar closure 0 (open) .. 1 (closed), e.g. a trigger; a
+        non-finite value repeats the previous output."""
+        ...
+
+    def retarget(
+        self, joint_positions_m: F64, joint_orientations_xyzw: F64, q_warm_rad: F64
+    ) -> F64:
+        """Joint targets for a tracked hand (``(26, 3)`` positions, ``(26, 4)`` orientations,
+        robot frame), starting from ``q_warm_rad`` where the mapper iterates; non-finite input
+        repeats the previous output."""
+        ...
 
 
 class RetargetResult(NamedTuple):
@@ -158,9 +189,9 @@ class DexRetargeter:
     """
 
     def __init__(self, model: pin.Model, hand: HandSpec, cfg: RetargetConfig) -> None:
-        if hand.kind != "dex3":
+        if hand.kind != "fingertips":
             raise RobotError(
-                f"hand {hand.name}: DexRetargeter needs kind 'dex3', got {hand.kind!r}"
+                f"hand {hand.name}: DexRetargeter needs kind 'fingertips', got {hand.kind!r}"
             )
         missing = [f for f in FINGERS if f not in hand.tip_frames]
         if missing:
@@ -557,6 +588,12 @@ class DexRetargeter:
         self._last = RetargetResult(q_hand, err, iters, beta)
         return RetargetResult(q_hand.copy(), err, iters, beta)
 
+    def retarget(
+        self, joint_positions_m: F64, joint_orientations_xyzw: F64, q_warm_rad: F64
+    ) -> F64:
+        """:class:`HandMapper`: :meth:`step`'s joint angles."""
+        return self.step(joint_positions_m, joint_orientations_xyzw, q_warm_rad).q_rad
+
     def _cost_floor(self) -> float:
         """A lower bound of the cost (no pinch) over all poses, for the current targets.
 
@@ -666,6 +703,22 @@ class GripperMapper:
         self._last_q = self.open_q.copy()
         self.held_count = 0
 
+    @property
+    def open_q_rad(self) -> F64:
+        """Joint targets fully open (closure 0)."""
+        return self.open_q
+
+    @property
+    def closed_q_rad(self) -> F64:
+        """Joint targets fully closed (closure 1)."""
+        return self.closed_q
+
+    def retarget(
+        self, joint_positions_m: F64, joint_orientations_xyzw: F64, q_warm_rad: F64
+    ) -> F64:
+        """:class:`HandMapper`: :meth:`from_pinch` (orientations and warm start unused)."""
+        return self.from_pinch(joint_positions_m)
+
     def opening_from_pinch(self, joint_positions_m: F64) -> float:
         """Opening fraction 0..1 from the thumb-index tip distance; NaN if not finite."""
         p = joint_positions_m
@@ -703,13 +756,13 @@ class GripperMapper:
         return self._last_q.copy()
 
 
-def make_retargeter(
-    model: pin.Model, hand: HandSpec, cfg: RetargetConfig
-) -> DexRetargeter | GripperMapper:
-    """The retargeter for ``hand.kind``."""
-    if hand.kind == "dex3":
+def make_retargeter(model: pin.Model, hand: HandSpec, cfg: RetargetConfig) -> HandMapper:
+    """The :class:`HandMapper` for ``hand.kind``."""
+    if hand.kind == "fingertips":
         return DexRetargeter(model, hand, cfg)
-    return GripperMapper(model, hand, cfg)
+    if hand.kind == "gripper":
+        return GripperMapper(model, hand, cfg)
+    raise RobotError(f"hand {hand.name}: no mapper for kind {hand.kind!r}")
 
 
 def synthesize_human_hand(

@@ -4,6 +4,7 @@ fragment). This module finds the folders (the package's own ``robots/`` and
 
 from __future__ import annotations
 
+import logging
 import math
 import os
 import re
@@ -19,7 +20,9 @@ import numpy as np
 
 from mirrorlimb.errors import RobotError
 from mirrorlimb.geometry import F64
-from mirrorlimb.robots.spec import ArmSpec, HandSpec
+from mirrorlimb.robots.spec import HAND_KIND_ALIASES, ArmSpec, HandSpec
+
+log = logging.getLogger(__name__)
 
 ERD_PACKAGE = "example-robot-data"
 
@@ -179,6 +182,16 @@ _SUBTABLE_KEYS = {
 }
 
 
+def _hand_kind(where: str, value: Any) -> str:
+    """A hand kind; an older name (``"dex3"``) is read as its new one, with a warning."""
+    kind = str(value)
+    new = HAND_KIND_ALIASES.get(kind)
+    if new is None:
+        return kind  # HandSpec checks it
+    log.warning("%s = %r is deprecated: it is now %r", where, kind, new)
+    return new
+
+
 def _table(where: str, value: Any, allowed: set[str]) -> dict[str, Any]:
     if not isinstance(value, dict):
         raise RobotError(f"{where}: must be a table")
@@ -230,7 +243,7 @@ def parse_robot_toml(name: str, folder: Path) -> RobotDef:
         hands = tuple(
             HandSpec(
                 name=str(h["name"]),
-                kind=str(h["kind"]),
+                kind=_hand_kind(f"{w} hands.kind", h["kind"]),
                 joint_names=_strs(f"{w} hands.joints", h["joints"]),
                 wrist_frame=str(h["wrist_frame"]),
                 tip_frames={str(k): str(v) for k, v in h.get("tip_frames", {}).items()},

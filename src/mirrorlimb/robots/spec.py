@@ -37,11 +37,18 @@ class ArmSpec:
             )
 
 
+#: Hand kinds: how a hand is driven from the operator's hand.
+HAND_KINDS = ("fingertips", "gripper")
+#: Older names of hand kinds, still read from robot.toml (with a warning).
+HAND_KIND_ALIASES = {"dex3": "fingertips"}
+
+
 @dataclass(frozen=True)
 class HandSpec:
     """One end effector's fingers.
 
-    ``kind`` is ``"dex3"`` (multi-finger, retargeted from fingertips) or ``"gripper"``
+    ``kind`` is one of :data:`HAND_KINDS`: ``"fingertips"`` (a multi-finger hand, retargeted
+    from the operator's fingertips, the fingers those of ``tip_frames``) or ``"gripper"``
     (parallel jaw, one width). ``tip_frames`` maps ``"thumb"``, ``"index"``, ``"middle"`` to
     Pinocchio frame names (MuJoCo sites of the same names); ``wrist_frame`` is the frame
     fingertip vectors are measured from. ``open_q_rad`` / ``closed_q_rad`` span the grasp
@@ -59,5 +66,8 @@ class HandSpec:
     def __post_init__(self) -> None:
         if self.name not in ("left", "right"):
             raise ValueError(f"hand name {self.name!r} must be 'left' or 'right'")
-        if self.kind not in ("dex3", "gripper"):
-            raise ValueError(f"hand kind {self.kind!r} must be 'dex3' or 'gripper'")
+        if self.kind not in HAND_KINDS:
+            hint = " ('dex3' is now 'fingertips')" if self.kind == "dex3" else ""
+            raise ValueError(
+                f"hand {self.name}: kind {self.kind!r} must be one of {HAND_KINDS}{hint}"
+            )
