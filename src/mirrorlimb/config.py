@@ -425,7 +425,7 @@ def _upgrade(data: Mapping[str, Any]) -> Mapping[str, Any]:
         "config: ik.position_only is replaced by ik.orientation_weight = 0 (position-only IK); "
         "read ik.position_only = %s as %s",
         str(value).lower(),
-        "ik.orientation_weight = 0" if value else "the default",
+        "ik.orientation_weight = 0" if value else "nothing (it did nothing)",
     )
     return {**data, "ik": ik}
 
