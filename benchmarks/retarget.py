@@ -27,10 +27,11 @@ from typing import Any
 import numpy as np
 
 from mirrorlimb.config import RetargetConfig
-from mirrorlimb.control.retarget import INDEX_TIP, THUMB_TIP, DexRetargeter, synthesize_human_hand
+from mirrorlimb.control.retarget import DexRetargeter, synthesize_human_hand
 from mirrorlimb.geometry import xyzw_from_rotvec
 from mirrorlimb.robots import load_robot
 from mirrorlimb.synthetic import hand as synthetic_hand
+from mirrorlimb.wire.hand_topology import INDEX_TIP, THUMB_TIP
 
 RATE_HZ = 90.0
 SCALE = 1.1
@@ -255,7 +256,7 @@ def main() -> int:
         "dex_retargeting": dex_retargeting_status(),
     }
     for hand in robot.hands:
-        if hand.kind != "dex3":
+        if hand.kind != "fingertips":
             continue
         rng = np.random.default_rng(0 if hand.name == "left" else 1)
         rt = DexRetargeter(robot.pin_model, hand, cfg)

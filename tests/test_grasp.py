@@ -209,7 +209,7 @@ def run_grasp(
     s.reset()
     p_home, q_home = s.site_pose(grasp_frame)
     R_home = matrix_from_xyzw(q_home)
-    if hand.kind == "dex3":
+    if hand.kind == "fingertips":
         x = R_home[:, 0].copy()
         x[2] = 0.0
         x /= np.linalg.norm(x)

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
+from mirrorlimb import geometry
 from mirrorlimb.errors import RobotError
 from mirrorlimb.geometry import F64
 
@@ -121,6 +122,40 @@ def _jit(fn: Any) -> Any:
     except RuntimeError as exc:  # no writable cache location: compile per process
         log.info("numba cache unavailable (%s); compiling per process", exc)
         return numba.njit(cache=False, nogil=False)(fn)
+
+
+def _drop_stale_cache() -> None:
+    """Numba's disk cache is keyed on each function's own file (this one), but the kernels
+    also compile code from geometry.py and hand_topology.py: when those change, the cached
+    kernels here are dropped so they are compiled anew (a stamp of their sources is kept)."""
+    import hashlib
+    from pathlib import Path
+
+    import mirrorlimb.wire.hand_topology as topology
+
+    digest = hashlib.sha256()
+    for mod in (geometry, topology):
+        digest.update(Path(str(mod.__file__)).read_bytes())
+    cache = Path(__file__).with_name("__pycache__")
+    stamp = cache / f"kernels.deps-{digest.hexdigest()[:16]}"
+    if stamp.exists() or not cache.is_dir():
+        return
+    try:
+        for old in cache.glob("kernels.*"):
+            old.unlink()
+        stamp.touch()
+    except OSError:  # a read-only install: its sources do not change either
+        pass
+
+
+_drop_stale_cache()
+
+# The scalar quaternion maths of mirrorlimb.geometry, compiled from that very source: every
+# helper becomes callable from compiled code, and the kernels call the two they need.
+for _helper in geometry.SCALAR_HELPERS:
+    numba.extending.register_jitable(_helper)
+_rotvec_t = _jit(geometry.rotvec_from_tuple_xyzw)
+_scaled_matrix_t = _jit(geometry.scaled_matrix_tuple_from_xyzw)
 
 
 @_jit
@@ -741,39 +776,35 @@ def hand_angles(p, quat, a_idx, b_idx, c_idx, out):  # type: ignore[no-untyped-d
         x1 = u2 * v0 - u0 * v2
         x2 = u0 * v1 - u1 * v0
         out[k] = math.atan2(math.sqrt(x0 * x0 + x1 * x1 + x2 * x2), u0 * v0 + u1 * v1 + u2 * v2)
-    x, y, z, w = quat[0], quat[1], quat[2], quat[3]
-    nq = math.sqrt(x * x + y * y + z * z + w * w)
-    if not (nq > 0.0 and math.isfinite(nq)):
-        out[n] = out[n + 1] = out[n + 2] = np.nan
-        return
-    if w < 0.0:
-        nq = -nq
-    x, y, z, w = x / nq, y / nq, z / nq, w / nq
-    s = math.sqrt(x * x + y * y + z * z)
-    f = 2.0 if s < 1e-12 else 2.0 * math.atan2(s, w) / s
-    out[n], out[n + 1], out[n + 2] = x * f, y * f, z * f
+    out[n], out[n + 1], out[n + 2] = _rotvec_t((quat[0], quat[1], quat[2], quat[3]))
 
 
 @_jit
-def retarget_targets(p, quat, scale, R_model_human, p_model_wrist, pinch_threshold, targets):  # type: ignore[no-untyped-def]
+def retarget_targets(  # type: ignore[no-untyped-def]
+    p, quat, wrist_and_tips, scale, R_model_human, p_model_wrist, pinch_threshold, targets
+):
     """The robot tip targets of a human hand, and the pinch blend (``DexRetargeter.step``).
 
     ``p`` (26, 3) OpenXR joint positions, ``quat`` (4,) the wrist orientation xyzw (any norm),
-    both in the robot frame. ``targets`` (3, 3) gets the thumb, index and middle tips relative
-    to the wrist, in the wrist's frame, scaled by ``scale`` and mapped by ``R_model_human`` and
-    ``p_model_wrist`` into the hand model's frame. Returns the pinch blend 0..1 (0 at or above
-    ``pinch_threshold`` of thumb-index distance, 1 at or below half of it, smoothstep between),
-    or -1 when the wrist orientation or a tip is not finite or the quaternion is ~0.
+    both in the robot frame. ``wrist_and_tips`` (1 + k,) ints: the rows of ``p`` of the wrist
+    and of the k tips (thumb, index, ...; the first two make the pinch). ``targets`` (k, 3) gets
+    the tips relative to the wrist, in the wrist's frame, scaled by ``scale`` and mapped by
+    ``R_model_human`` and ``p_model_wrist`` into the hand model's frame. Returns the pinch blend
+    0..1 (0 at or above ``pinch_threshold`` of thumb-index distance, 1 at or below half of it,
+    smoothstep between), or -1 when the wrist orientation or a tip is not finite or the
+    quaternion is ~0.
     """
     x, y, z, w = quat[0], quat[1], quat[2], quat[3]
     qn = x * x + y * y + z * z + w * w
     if not (math.isfinite(qn) and qn > 1e-6):
         return -1.0
-    d = np.empty((3, 3))
-    for k in range(3):
-        tip = 5 + 5 * k  # thumb, index, middle tips
+    nt = wrist_and_tips.shape[0] - 1
+    wrist = wrist_and_tips[0]
+    d = np.empty((nt, 3))
+    for k in range(nt):
+        tip = wrist_and_tips[1 + k]
         for i in range(3):
-            v = p[tip, i] - p[1, i]
+            v = p[tip, i] - p[wrist, i]
             if not math.isfinite(v):
                 return -1.0
             d[k, i] = v
@@ -785,15 +816,17 @@ def retarget_targets(p, quat, scale, R_model_human, p_model_wrist, pinch_thresho
         beta = t * t * (3.0 - 2.0 * t)
     # the wrist's rotation matrix times |quat|^2; A = scale / |quat|^2 R_model_human Rw'
     Rw = np.empty((3, 3))
-    Rw[0, 0] = w * w + x * x - y * y - z * z
-    Rw[0, 1] = 2 * (x * y - z * w)
-    Rw[0, 2] = 2 * (x * z + y * w)
-    Rw[1, 0] = 2 * (x * y + z * w)
-    Rw[1, 1] = w * w - x * x + y * y - z * z
-    Rw[1, 2] = 2 * (y * z - x * w)
-    Rw[2, 0] = 2 * (x * z - y * w)
-    Rw[2, 1] = 2 * (y * z + x * w)
-    Rw[2, 2] = w * w - x * x - y * y + z * z
+    (
+        Rw[0, 0],
+        Rw[0, 1],
+        Rw[0, 2],
+        Rw[1, 0],
+        Rw[1, 1],
+        Rw[1, 2],
+        Rw[2, 0],
+        Rw[2, 1],
+        Rw[2, 2],
+    ) = _scaled_matrix_t((x, y, z, w))
     f = scale / qn
     A = np.empty((3, 3))
     for i in range(3):
@@ -803,7 +836,7 @@ def retarget_targets(p, quat, scale, R_model_human, p_model_wrist, pinch_thresho
                 + R_model_human[i, 1] * Rw[j, 1]
                 + R_model_human[i, 2] * Rw[j, 2]
             )
-    for k in range(3):
+    for k in range(nt):
         for i in range(3):
             targets[k, i] = (
                 A[i, 0] * d[k, 0] + A[i, 1] * d[k, 1] + A[i, 2] * d[k, 2] + p_model_wrist[i]

@@ -34,7 +34,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from mirrorlimb.config import Config
-from mirrorlimb.control.gate import ArmGate, GateDecision, HandGate, hand_theta
+from mirrorlimb.control.gate import NUM_HAND_THETA, ArmGate, GateDecision, HandGate, hand_theta
 from mirrorlimb.control.ik import ArmIK, ArmTarget, IkResult
 from mirrorlimb.control.records import (
     CommandRecord,
@@ -46,7 +46,7 @@ from mirrorlimb.control.records import (
     TaskRecord,
     TransformsRecord,
 )
-from mirrorlimb.control.retarget import DexRetargeter, GripperMapper, make_retargeter
+from mirrorlimb.control.retarget import HandMapper, make_retargeter
 from mirrorlimb.control.task import TaskMonitor, object_rows
 from mirrorlimb.control.teleop import ArmIntent, ArmTeleop, Event, Source
 from mirrorlimb.errors import StateError
@@ -55,11 +55,11 @@ from mirrorlimb.inputs.hub import InputHub, Sample, SlotSnapshot
 from mirrorlimb.robots import Robot
 from mirrorlimb.robots.task import Layout, layout_json, sample_layout
 from mirrorlimb.sim.simulation import Sim
+from mirrorlimb.wire.hand_topology import WRIST
 from mirrorlimb.wire.schema import HandFrame, HandleFrame
 
 STAGES = ("teleop", "gate", "ik", "retarget", "physics", "record")
 N_ARM_THETA = 4
-N_HAND_THETA = 22
 #: /tf every this many ticks (at 100 Hz: 50 Hz)
 TF_EVERY_TICKS = 2
 
@@ -112,9 +112,9 @@ class _Arm:
 class _Hand:
     side: str
     idx: np.ndarray
-    mapper: DexRetargeter | GripperMapper
+    mapper: HandMapper
     gate: HandGate
-    theta: F64 = field(default_factory=lambda: np.zeros(N_HAND_THETA))
+    theta: F64 = field(default_factory=lambda: np.zeros(NUM_HAND_THETA))
     engaged: bool = False
     closure: float = 0.0
 
@@ -176,7 +176,7 @@ class Pipeline:
                 hspec.name,
                 hidx,
                 make_retargeter(robot.pin_model, hspec, cfg.retarget),
-                HandGate(cfg.gate, N_HAND_THETA, len(hidx), self.stale_ns),
+                HandGate(cfg.gate, NUM_HAND_THETA, len(hidx), self.stale_ns),
             )
         self._snap = SlotSnapshot()
         self._engage_requests: deque[tuple[str, bool]] = deque()
@@ -279,11 +279,7 @@ class Pipeline:
         if h is None:
             return 0.0
         q = self.sim.q_rad(self._q_meas)[h.idx]
-        mapper = h.mapper
-        if isinstance(mapper, DexRetargeter):
-            lo, hi = mapper.open_q_rad, mapper.closed_q_rad
-        else:
-            lo, hi = mapper.closure(0.0), mapper.closure(1.0)
+        lo, hi = h.mapper.open_q_rad, h.mapper.closed_q_rad
         span = hi - lo
         mask = np.abs(span) > 1e-9
         if not np.any(mask):
@@ -503,15 +499,12 @@ class Pipeline:
         if not intent.fresh:
             info.hand_decisions[h.side] = h.gate.tick_without_input(t_ns)
             return
-        hand_theta(joints, quats[1], out=h.theta)
+        hand_theta(joints, quats[WRIST], out=h.theta)
         pre = h.gate.pre(t_ns, h.theta)
         if not pre.solve:
             info.hand_decisions[h.side] = pre.decision
             return
-        if isinstance(mapper, DexRetargeter):
-            q = mapper.step(joints, quats, self.q_des[h.idx]).q_rad
-        else:
-            q = mapper.from_pinch(joints)
+        q = mapper.retarget(joints, quats, self.q_des[h.idx])
         decision = h.gate.post(t_ns, q)
         info.hand_decisions[h.side] = decision
         if decision.execute:

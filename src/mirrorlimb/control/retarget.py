@@ -1,8 +1,9 @@
 """Hand retargeting: a tracked human hand (26 OpenXR joints) -> robot hand joint angles.
 
-Two kinds of end effector, chosen by :class:`~mirrorlimb.robots.spec.HandSpec` ``kind``:
+Two kinds of end effector, chosen by :class:`~mirrorlimb.robots.spec.HandSpec` ``kind``; both
+are :class:`HandMapper` s (what the pipeline drives), made by :func:`make_retargeter`:
 
-``"dex3"`` (:class:`DexRetargeter`)
+``"fingertips"`` (:class:`DexRetargeter`)
     Fingertip-vector optimisation. The human thumb, index and middle tips are taken relative to
     the human wrist, expressed in the wrist's own frame (so arm motion does not matter), scaled
     to the robot hand and rotated into the robot's wrist frame. A few projected
@@ -29,16 +30,30 @@ from __future__ import annotations
 
 import logging
 import math
-from typing import NamedTuple
+from typing import NamedTuple, Protocol
 
 import numpy as np
 import pinocchio as pin
+from numpy.typing import NDArray
 
 from mirrorlimb.config import RetargetConfig
 from mirrorlimb.control import kernels as kernel
 from mirrorlimb.errors import RobotError
 from mirrorlimb.geometry import F64, matrix_from_xyzw, xyzw_from_matrix
 from mirrorlimb.robots.spec import HandSpec
+from mirrorlimb.wire.hand_topology import (
+    INDEX_CHAIN,
+    INDEX_TIP,
+    LITTLE_CHAIN,
+    MIDDLE_CHAIN,
+    MIDDLE_TIP,
+    NUM_JOINTS,
+    PALM,
+    RING_CHAIN,
+    THUMB_CHAIN,
+    THUMB_TIP,
+    WRIST,
+)
 
 log = logging.getLogger(__name__)
 
@@ -48,21 +63,13 @@ _update_frame = pin.updateFramePlacement
 _frame_jacobian = pin.getFrameJacobian
 _LWA = pin.LOCAL_WORLD_ALIGNED
 
-# OpenXR XrHandJointEXT indices.
-PALM = 0
-WRIST = 1
-THUMB_CHAIN = (1, 2, 3, 4, 5)  # wrist, metacarpal, proximal, distal, tip
-INDEX_CHAIN = (1, 6, 7, 8, 9, 10)  # wrist, metacarpal, proximal, intermediate, distal, tip
-MIDDLE_CHAIN = (1, 11, 12, 13, 14, 15)
-RING_CHAIN = (1, 16, 17, 18, 19, 20)
-LITTLE_CHAIN = (1, 21, 22, 23, 24, 25)
-THUMB_TIP = 5
-INDEX_TIP = 10
-MIDDLE_TIP = 15
-N_JOINTS = 26
-
+#: The human fingers whose tips are retargeted, and their chains (wrist to tip).
 FINGERS = ("thumb", "index", "middle")
 _HUMAN_CHAINS = (THUMB_CHAIN, INDEX_CHAIN, MIDDLE_CHAIN)
+#: What :func:`~mirrorlimb.control.kernels.retarget_targets` reads: the wrist, then the tips.
+_WRIST_AND_TIPS: NDArray[np.int64] = np.array(
+    [WRIST, THUMB_TIP, INDEX_TIP, MIDDLE_TIP], dtype=np.int64
+)
 
 # Wrist-to-tip bone path lengths of an average adult hand (thumb, index, middle), metres. Used
 # for the scale until an operator is calibrated.
@@ -74,6 +81,36 @@ _RESTART_PAUSE_MAX = 512
 _EXTRAPOLATE_MAX_RAD = 0.3  # larger frame-to-frame changes are not extrapolated
 _SCALE_MIN = 0.2
 _SCALE_MAX = 5.0
+
+
+class HandMapper(Protocol):
+    """One robot hand driven from the operator: what the control pipeline calls.
+
+    Joint vectors are (n,) in ``HandSpec.joint_names`` order, in each joint's unit (rad or m).
+    """
+
+    @property
+    def open_q_rad(self) -> F64:
+        """Joints at closure 0 (the hand open)."""
+        ...
+
+    @property
+    def closed_q_rad(self) -> F64:
+        """Joints at closure 1 (the hand closed)."""
+        ...
+
+    def closure(self, value: float) -> F64:
+        """Joint targets for a scalar closure 0 (open) .. 1 (closed), e.g. a trigger; a
+        non-finite value repeats the previous output."""
+        ...
+
+    def retarget(
+        self, joint_positions_m: F64, joint_orientations_xyzw: F64, q_warm_rad: F64
+    ) -> F64:
+        """Joint targets for a tracked hand (``(26, 3)`` positions, ``(26, 4)`` orientations,
+        robot frame), starting from ``q_warm_rad`` where the mapper iterates; non-finite input
+        repeats the previous output."""
+        ...
 
 
 class RetargetResult(NamedTuple):
@@ -152,9 +189,9 @@ class DexRetargeter:
     """
 
     def __init__(self, model: pin.Model, hand: HandSpec, cfg: RetargetConfig) -> None:
-        if hand.kind != "dex3":
+        if hand.kind != "fingertips":
             raise RobotError(
-                f"hand {hand.name}: DexRetargeter needs kind 'dex3', got {hand.kind!r}"
+                f"hand {hand.name}: DexRetargeter needs kind 'fingertips', got {hand.kind!r}"
             )
         missing = [f for f in FINGERS if f not in hand.tip_frames]
         if missing:
@@ -288,8 +325,9 @@ class DexRetargeter:
         # Compile (or load) the kernel for exactly these argument types now, not in a tick.
         q0 = self._q.copy()
         _retarget_targets(
-            np.zeros((N_JOINTS, 3)),
+            np.zeros((NUM_JOINTS, 3)),
             np.array([0.0, 0.0, 0.0, 1.0]),
+            _WRIST_AND_TIPS,
             self.scale,
             self._R_model_human,
             self._p_model_wrist,
@@ -420,7 +458,7 @@ class DexRetargeter:
         The result is clipped to [0.2, 5].
         """
         p = np.asarray(open_hand_positions_m, dtype=np.float64)
-        if p.shape != (N_JOINTS, 3) or not np.all(np.isfinite(p)):
+        if p.shape != (NUM_JOINTS, 3) or not np.all(np.isfinite(p)):
             log.warning("calibrate: need finite (26, 3) joint positions; scale unchanged")
             return self.scale
         human = sum(
@@ -461,7 +499,7 @@ class DexRetargeter:
         counts ``held_count``. Raises ``ValueError`` on wrong shapes (a caller bug).
         """
         p = joint_positions_m
-        if p.shape != (N_JOINTS, 3) or joint_orientations_xyzw.shape != (N_JOINTS, 4):
+        if p.shape != (NUM_JOINTS, 3) or joint_orientations_xyzw.shape != (NUM_JOINTS, 4):
             raise ValueError(
                 f"hand joints must be (26, 3) positions and (26, 4) quaternions, got "
                 f"{p.shape} and {joint_orientations_xyzw.shape}"
@@ -472,6 +510,7 @@ class DexRetargeter:
             _retarget_targets(
                 _as_c(p),
                 _as_c(joint_orientations_xyzw[WRIST]),
+                _WRIST_AND_TIPS,
                 self.scale,
                 self._R_model_human,
                 self._p_model_wrist,
@@ -548,6 +587,12 @@ class DexRetargeter:
             return self._hold()
         self._last = RetargetResult(q_hand, err, iters, beta)
         return RetargetResult(q_hand.copy(), err, iters, beta)
+
+    def retarget(
+        self, joint_positions_m: F64, joint_orientations_xyzw: F64, q_warm_rad: F64
+    ) -> F64:
+        """:class:`HandMapper`: :meth:`step`'s joint angles."""
+        return self.step(joint_positions_m, joint_orientations_xyzw, q_warm_rad).q_rad
 
     def _cost_floor(self) -> float:
         """A lower bound of the cost (no pinch) over all poses, for the current targets.
@@ -658,6 +703,22 @@ class GripperMapper:
         self._last_q = self.open_q.copy()
         self.held_count = 0
 
+    @property
+    def open_q_rad(self) -> F64:
+        """Joint targets fully open (closure 0)."""
+        return self.open_q
+
+    @property
+    def closed_q_rad(self) -> F64:
+        """Joint targets fully closed (closure 1)."""
+        return self.closed_q
+
+    def retarget(
+        self, joint_positions_m: F64, joint_orientations_xyzw: F64, q_warm_rad: F64
+    ) -> F64:
+        """:class:`HandMapper`: :meth:`from_pinch` (orientations and warm start unused)."""
+        return self.from_pinch(joint_positions_m)
+
     def opening_from_pinch(self, joint_positions_m: F64) -> float:
         """Opening fraction 0..1 from the thumb-index tip distance; NaN if not finite."""
         p = joint_positions_m
@@ -695,13 +756,13 @@ class GripperMapper:
         return self._last_q.copy()
 
 
-def make_retargeter(
-    model: pin.Model, hand: HandSpec, cfg: RetargetConfig
-) -> DexRetargeter | GripperMapper:
-    """The retargeter for ``hand.kind``."""
-    if hand.kind == "dex3":
+def make_retargeter(model: pin.Model, hand: HandSpec, cfg: RetargetConfig) -> HandMapper:
+    """The :class:`HandMapper` for ``hand.kind``."""
+    if hand.kind == "fingertips":
         return DexRetargeter(model, hand, cfg)
-    return GripperMapper(model, hand, cfg)
+    if hand.kind == "gripper":
+        return GripperMapper(model, hand, cfg)
+    raise RobotError(f"hand {hand.name}: no mapper for kind {hand.kind!r}")
 
 
 def synthesize_human_hand(
@@ -721,7 +782,7 @@ def synthesize_human_hand(
     """
     R_wh = retargeter.R_wrist_human
     chains = [(c @ R_wh) / scale for c in retargeter.chain_points_wrist_m(q_rad)]  # human frame
-    h = np.zeros((N_JOINTS, 3))
+    h = np.zeros((NUM_JOINTS, 3))
     thumb, index, middle = chains
     h[list(THUMB_CHAIN)] = _resample(thumb, len(THUMB_CHAIN))
     h[list(INDEX_CHAIN)] = _resample(index, len(INDEX_CHAIN))
@@ -733,7 +794,7 @@ def synthesize_human_hand(
     h[PALM] = 0.5 * (h[WRIST] + h[MIDDLE_CHAIN[2]])
     R_world_hw = matrix_from_xyzw(np.asarray(quat_world_wrist_xyzw, dtype=np.float64))
     pos = h @ R_world_hw.T + np.asarray(pos_world_wrist_m, dtype=np.float64)
-    quat = np.tile(xyzw_from_matrix(R_world_hw), (N_JOINTS, 1))
+    quat = np.tile(xyzw_from_matrix(R_world_hw), (NUM_JOINTS, 1))
     return pos, quat
 
 
