@@ -53,6 +53,8 @@ from mirrorlimb.transport.streams import RateLimitedLog
 log = logging.getLogger(__name__)
 
 METADATA_NAME: Final = "mirrorlimb"
+#: Metadata record written when an episode finishes: the recorder's losses (JSON counts).
+STATS_METADATA_NAME: Final = "mirrorlimb.stats"
 PROFILE: Final = ""  # JSON + JSON Schema: no MCAP profile
 _COMPRESSION: Final[Mapping[str, CompressionType]] = {
     "zstd": CompressionType.ZSTD,
@@ -630,6 +632,10 @@ class Recorder:
             self._bytes = ep.stream.tell()
 
     def _finish(self, ep: _Episode) -> None:
+        # what was lost on the way in, so `mirrorlimb info DIR` can warn about it later
+        st = self.stats()
+        keys = ("written_by_topic", "dropped_by_topic", "nonfinite_to_null", "clamped_log_time")
+        ep.writer.add_metadata(STATS_METADATA_NAME, {k: json.dumps(st[k]) for k in keys})
         ep.writer.finish()  # type: ignore[no-untyped-call]
         ep.stream.flush()
         with self._stats_lock:
@@ -666,11 +672,13 @@ class EpisodeReader:
 
     Iterate :meth:`messages`; afterwards ``truncated`` says whether the file ended without a
     footer (killed recorder), ``truncation`` why the reading stopped, and ``metadata`` holds
-    the ``mirrorlimb`` metadata record.
+    the ``mirrorlimb`` metadata record (merged, if there are several); ``records`` every
+    metadata record by name (e.g. ``mirrorlimb.stats``, written when the episode finished).
     """
 
     path: Path
     metadata: dict[str, str] = dataclasses.field(default_factory=dict)
+    records: dict[str, dict[str, str]] = dataclasses.field(default_factory=dict)
     truncated: bool = False
     truncation: str | None = None
     complete: bool = False
@@ -708,8 +716,10 @@ class EpisodeReader:
                         schemas[rec.id] = rec
                     elif isinstance(rec, Channel):
                         channels[rec.id] = rec
-                    elif isinstance(rec, Metadata) and rec.name == METADATA_NAME:
-                        self.metadata = dict(rec.metadata)
+                    elif isinstance(rec, Metadata):
+                        self.records.setdefault(rec.name, {}).update(rec.metadata)
+                        if rec.name == METADATA_NAME:
+                            self.metadata.update(rec.metadata)
                     elif isinstance(rec, Footer):
                         self.complete = True
         self.truncated = not self.complete
@@ -733,6 +743,12 @@ def read_episode(
     reader = _open_reader(path)
     for topic, t_ns, data in reader.messages(topics):
         yield topic, t_ns, json.loads(data)
+
+
+def open_reader(path: str | Path) -> EpisodeReader:
+    """An :class:`EpisodeReader` of ``path``; RecordingError naming it if it is missing or not
+    an MCAP file."""
+    return _open_reader(path)
 
 
 def _open_reader(path: str | Path) -> EpisodeReader:
@@ -875,11 +891,13 @@ def summarize(path: str | Path) -> dict[str, Any]:
 
 __all__ = [
     "METADATA_NAME",
+    "STATS_METADATA_NAME",
     "EpisodeReader",
     "Recorder",
     "episode_name",
     "image_bytes",
     "next_index",
+    "open_reader",
     "read_episode",
     "summarize",
 ]
