@@ -20,7 +20,8 @@ SUBCOMMANDS: dict[str, str] = {
     "serve": "run the daemon: headset page, UDP hand stream, control loop, recorder",
     "demo": "run the whole pipeline with a synthetic operator (no headset needed)",
     "replay": "re-run a recorded episode through the pipeline (--check compares commands)",
-    "info": "summarise a recorded episode",
+    "info": "summarise a recorded episode, or a folder of them",
+    "report": "write an HTML report with figures of a recorded episode",
     "cert": "show (and create if needed) the TLS certificate the headset page uses",
     "doctor": "check this machine: certificate, ports, offscreen rendering, page packages",
     "robots": "list the robot definitions",
@@ -78,7 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
                 help="compare replayed commands with the recorded ones",
             )
         if name == "info":
-            p.add_argument("file", metavar="FILE", help="an MCAP episode")
+            p.add_argument("file", metavar="FILE|DIR", help="an MCAP episode, or a folder of them")
         if name == "cert":
             p.add_argument("--cert", metavar="PEM", help="inspect this certificate instead")
         module = _command_module(name)

@@ -1,17 +1,40 @@
-"""``mirrorlimb info FILE``: summarise a recorded episode (also one cut short by a crash)."""
+"""``mirrorlimb info FILE|DIR``: summarise a recorded episode (also one cut short by a crash),
+or every episode in a folder."""
 
 from __future__ import annotations
 
 import argparse
 import datetime as dt
 import json
+import math
+from pathlib import Path
 from typing import Any
 
 from mirrorlimb.record import summarize
+from mirrorlimb.survey import DEFAULT_GAP_MS, format_folder, read_outcome, survey_folder
+
+
+def positive_ms(text: str) -> float:
+    """argparse type: a positive, finite number of ms."""
+    try:
+        v = float(text)
+    except ValueError:
+        v = math.nan
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a positive number of ms")
+    return v
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print the summary as JSON")
+    parser.add_argument(
+        "--gap-ms",
+        type=positive_ms,
+        default=DEFAULT_GAP_MS,
+        metavar="MS",
+        help="DIR: a pause longer than this in an input stream or the tick is a warning "
+        f"(default {DEFAULT_GAP_MS:g})",
+    )
 
 
 def _when(ns: str | None) -> str:
@@ -23,6 +46,17 @@ def _when(ns: str | None) -> str:
         return "?"
 
 
+def _task_line(meta: dict[str, Any]) -> str:
+    o = read_outcome(meta)
+    if o.success is None:
+        result = "outcome unknown" if o.outcome is None else f"outcome {json.dumps(o.outcome)}"
+    else:
+        result = "success" if o.success else "failure"
+        if o.time_to_success_s is not None:
+            result += f" in {o.time_to_success_s:.1f} s"
+    return f"{o.task or 'unknown'}   {result}"
+
+
 def format_summary(s: dict[str, Any]) -> str:
     """The human-readable text of a :func:`mirrorlimb.record.summarize` result."""
     meta = s["metadata"]
@@ -32,6 +66,7 @@ def format_summary(s: dict[str, Any]) -> str:
         f"state     {state}",
         f"robot     {meta.get('robot', '?')}   version {meta.get('version', '?')}   "
         f"started {_when(meta.get('start_time_ns'))}",
+        f"task      {_task_line(meta)}",
         f"duration  {s['duration_s']:.3f} s   messages {s['messages']}   "
         f"size {s['size_bytes'] / 1e6:.2f} MB",
         "",
@@ -64,6 +99,11 @@ def format_summary(s: dict[str, Any]) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    if Path(args.file).is_dir():
+        folder = survey_folder(args.file, getattr(args, "gap_ms", DEFAULT_GAP_MS))
+        as_json = getattr(args, "json", False)
+        print(json.dumps(folder, indent=2) if as_json else format_folder(folder))
+        return 0
     summary = summarize(args.file)
     if getattr(args, "json", False):
         print(json.dumps(summary, indent=2))
