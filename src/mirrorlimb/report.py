@@ -619,13 +619,15 @@ def gate_figure(data: EpisodeData) -> ReportFigure:
     return ReportFigure("gate", title, _png(fig), True)
 
 
-def _plain_log(ax: Axes, which: str) -> None:
+def _plain_log(ax: Axes, which: str, decades: float = 1.0) -> None:
     """Log scale on the ``"x"`` or ``"y"`` axis with plain decimal labels and no minor labels
-    (mathtext tick labels cost seconds per figure)."""
+    (mathtext tick labels cost seconds per figure). ``decades`` the data spans: 1-2-5 ticks
+    over up to two decades, powers of ten beyond (so labels do not collide)."""
     if which == "x":
         ax.set_xscale("log")
         axis: XAxis | YAxis = ax.xaxis
-        axis.set_major_locator(LogLocator(base=10.0, subs=(1.0, 2.0, 5.0)))
+        subs = (1.0, 2.0, 5.0) if decades <= 2.0 else (1.0,)
+        axis.set_major_locator(LogLocator(base=10.0, subs=subs))
     else:
         ax.set_yscale("log")
         axis = ax.yaxis
@@ -656,7 +658,7 @@ def latency_figure(data: EpisodeData) -> ReportFigure:
             lo = float(positive.min())
             top = max(hi, lo * 1.01)
             ax.hist(positive, bins=np.geomspace(lo, top, 41), color="#5c6bc0")
-            _plain_log(ax, "x")
+            _plain_log(ax, "x", math.log10(top / lo))
         for v, style, label in ((p50, "-", "p50"), (p99, "--", "p99")):
             if v > 0:
                 ax.axvline(
@@ -669,7 +671,7 @@ def latency_figure(data: EpisodeData) -> ReportFigure:
         _plain_log(ax, "y")
         ax.set_xlabel("ms (log scale)")
         ax.set_ylabel("count")
-        ax.legend(fontsize=7, loc="upper right")
+        ax.legend(fontsize=7, loc="best")
         ax.grid(True, alpha=0.3)
     for ax in axes[len(series) :]:
         ax.set_axis_off()
