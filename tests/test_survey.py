@@ -9,12 +9,12 @@ from typing import Any
 
 import pytest
 
+from mcap_files import torn_copy, write_mcap
 from mirrorlimb import cli
 from mirrorlimb.config import RecordConfig
 from mirrorlimb.errors import RecordingError
 from mirrorlimb.record import STATS_METADATA_NAME, Recorder, open_reader, read_episode
 from mirrorlimb.survey import read_outcome, survey_episode, survey_folder, task_event_label
-from mcap_files import torn_copy, write_mcap
 
 DEMO = Path(__file__).parent / "data" / "demo_episode.mcap"
 TICK_NS = 10_000_000
@@ -248,5 +248,5 @@ def test_info_file_shows_task_and_outcome(
 
 
 def test_survey_of_a_missing_file_names_it(tmp_path: Path) -> None:
-    with pytest.raises(RecordingError, match="missing.mcap"):
+    with pytest.raises(RecordingError, match=r"missing\.mcap"):
         survey_episode(tmp_path / "missing.mcap")
