@@ -74,11 +74,14 @@ class EpisodeReader:
     Iterate :meth:`messages`; afterwards ``complete`` says whether the footer was reached,
     ``truncated`` whether the file ended without one (killed recorder), ``truncation`` why the
     reading stopped, and ``metadata`` holds the ``mirrorlimb`` metadata: the record written at
-    the start, updated by the one written at the end (``outcome``), if the reading got there.
+    the start, updated by the one written at the end (``outcome``), if the reading got there;
+    ``records`` every metadata record by name (e.g. ``mirrorlimb.stats``, the recorder's losses
+    written when the episode finished).
     """
 
     path: Path
     metadata: dict[str, str] = field(default_factory=dict)
+    records: dict[str, dict[str, str]] = field(default_factory=dict)
     truncated: bool = False
     truncation: str | None = None
     complete: bool = False
@@ -88,6 +91,7 @@ class EpisodeReader:
         self.complete = self.truncated = False
         self.truncation = None
         self.metadata = {}
+        self.records = {}
         with open(self.path, "rb") as f:
             try:
                 mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
@@ -137,6 +141,7 @@ class EpisodeReader:
                     channels[channel_id] = mm[at : at + n].decode()
                 elif opcode == Opcode.METADATA:
                     name, values = _metadata(mm, body)
+                    self.records.setdefault(name, {}).update(values)
                     if name == METADATA_NAME:  # a later one (the outcome) adds to the first
                         self.metadata.update(values)
                 elif opcode == Opcode.FOOTER:
@@ -188,7 +193,7 @@ class EpisodeReader:
             return None
 
 
-def open_episode(path: str | Path) -> EpisodeReader:
+def open_reader(path: str | Path) -> EpisodeReader:
     """A reader of episode ``path``; RecordingError if it cannot be read or is not MCAP."""
     p = Path(path)
     try:
@@ -209,14 +214,14 @@ def read_episode(
     Works on a file cut short by a killed recorder: it yields every message of every whole
     chunk and stops without raising. Raises RecordingError if the file is not an MCAP file.
     """
-    reader = open_episode(path)
+    reader = open_reader(path)
     for topic, t_ns, data in reader.messages(topics):
         yield topic, t_ns, json.loads(data)
 
 
 def read_metadata(path: str | Path) -> dict[str, str]:
     """The episode's ``mirrorlimb`` metadata record (written before any message)."""
-    reader = open_episode(path)
+    reader = open_reader(path)
     for _ in reader.messages():
         if reader.metadata:
             break
@@ -227,7 +232,7 @@ def read_metadata(path: str | Path) -> dict[str, str]:
 
 def read_outcome(path: str | Path) -> dict[str, Any] | None:
     """The episode's task outcome (written when it was finished), or None if it has none."""
-    reader = open_episode(path)
+    reader = open_reader(path)
     for _ in reader.messages(set()):
         pass
     text = reader.metadata.get("outcome")

@@ -9,7 +9,7 @@ from typing import Any, TypeGuard
 
 import numpy as np
 
-from mirrorlimb.episodes.reader import open_episode
+from mirrorlimb.episodes.reader import open_reader
 
 
 def _is_number(v: Any) -> TypeGuard[float]:
@@ -37,7 +37,7 @@ def summarize(path: str | Path) -> dict[str, Any]:
     ``*_ms`` number in ``/metrics`` (e.g.
     ``input_to_command_ms``). Works on truncated files (``truncated`` is then True).
     """
-    reader = open_episode(path)
+    reader = open_reader(path)
     topics: dict[str, dict[str, Any]] = {}
     gate_frames = gate_accepted = gate_rejected = 0
     gate_by_layer: dict[str, int] = {}

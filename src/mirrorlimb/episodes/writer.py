@@ -53,6 +53,8 @@ from mirrorlimb.wire.schema import HandFrame, HandleFrame, encode_hand_frame, en
 
 log = logging.getLogger(__name__)
 
+#: Metadata record written when an episode finishes: the recorder's losses (JSON counts).
+STATS_METADATA_NAME: Final = "mirrorlimb.stats"
 PROFILE: Final = ""  # JSON + JSON Schema: no MCAP profile
 _COMPRESSION: Final[Mapping[str, CompressionType]] = {
     "zstd": CompressionType.ZSTD,
@@ -646,6 +648,10 @@ class Recorder:
     def _finish(self, ep: _Episode) -> None:
         if ep.final_metadata:  # a second "mirrorlimb" record: readers merge it (the outcome)
             ep.writer.add_metadata(METADATA_NAME, ep.final_metadata)
+        # what was lost on the way in, so `mirrorlimb info DIR` can warn about it later
+        st = self.stats()
+        keys = ("written_by_topic", "dropped_by_topic", "nonfinite_to_null", "clamped_log_time")
+        ep.writer.add_metadata(STATS_METADATA_NAME, {k: json.dumps(st[k]) for k in keys})
         ep.writer.finish()  # type: ignore[no-untyped-call]
         ep.stream.flush()
         with self._stats_lock:
@@ -672,4 +678,4 @@ class Recorder:
         log.error("%s", text)
 
 
-__all__ = ["METADATA_NAME", "Recorder", "episode_name", "next_index"]
+__all__ = ["METADATA_NAME", "STATS_METADATA_NAME", "Recorder", "episode_name", "next_index"]
