@@ -21,6 +21,7 @@ SUBCOMMANDS: dict[str, str] = {
     "demo": "run the whole pipeline with a synthetic operator (no headset needed)",
     "replay": "re-run a recorded episode through the pipeline (--check compares commands)",
     "info": "summarise a recorded episode",
+    "export": "export episodes to one LeRobot v3.0 dataset (parquet + AV1 video)",
     "cert": "show (and create if needed) the TLS certificate the headset page uses",
     "doctor": "check this machine: certificate, ports, offscreen rendering, page packages",
     "robots": "list the robot definitions",
