@@ -77,12 +77,14 @@ def _column_stats(values: npt.NDArray[np.generic], count: int) -> Stats:
         for key in QUANTILE_KEYS:
             stats[key] = mean.copy()
         return stats
-    mean = values.mean(axis=0)
-    mean_sq = (values.astype(np.float64) ** 2).mean(axis=0)
-    stats["mean"] = mean
-    stats["std"] = np.sqrt(np.maximum(0.0, mean_sq - mean.astype(np.float64) ** 2))
+    # float64 and the centred form: LeRobot's E[x^2] - E[x]^2 in float32 loses the spread of
+    # values far from zero (joint angles ~1 rad are fine, indices ~1e5 are not)
+    as64 = values.astype(np.float64)
+    mean64 = as64.mean(axis=0)
+    stats["mean"] = mean64
+    stats["std"] = np.sqrt(((as64 - mean64) ** 2).mean(axis=0))
     stats["count"] = np.array([count], dtype=np.int64)
-    stats.update(_quantiles_from_histogram(values.astype(np.float64)))
+    stats.update(_quantiles_from_histogram(as64))
     return stats
 
 
