@@ -14,7 +14,7 @@ with ``t_s`` the log time in seconds from ``BASE_NS``.
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -55,8 +55,13 @@ def write_episode(
     task: str | None = "put the cube in the box",
     outcome: dict[str, Any] | None = None,
     joints: Sequence[str] = JOINTS,
+    image: Callable[[int, int, int], bytes] | None = None,
 ) -> Path:
-    """Record one synthetic episode into ``directory``; returns its path."""
+    """Record one synthetic episode into ``directory``; returns its path.
+
+    ``image(index, width, height)`` makes camera image ``index`` (JPEG); default: flat colours.
+    """
+    make_image = image or _image
     metadata: dict[str, Any] = {}
     if task is not None:
         metadata["task"] = task
@@ -97,7 +102,7 @@ def write_episode(
     for name in cameras:
         for i in range(n_images):
             t = BASE_NS + CAMERA_OFFSET_NS + i * cam_ns
-            assert rec.write_image(name, t, _image(i, *size), f"{name}_camera")
+            assert rec.write_image(name, t, make_image(i, *size), f"{name}_camera")
     path = rec.stop()
     assert path is not None
     return path
