@@ -567,3 +567,27 @@ def test_jpeg_helper_is_what_the_episodes_hold(episodes: list[Path]) -> None:
         assert abs(float(rgb[..., 0].mean()) - red_level(i)) < 2
         if i == 3:
             break
+
+
+def test_the_foxglove_layout_shows_recorded_topics() -> None:
+    from mirrorlimb.mcap_schemas import TOPIC_SCHEMAS
+
+    layout = json.loads((Path(__file__).parent.parent / "docs/foxglove-layout.json").read_text())
+    panels = layout["configById"]
+
+    def leaves(node: Any) -> list[str]:
+        return [node] if isinstance(node, str) else leaves(node["first"]) + leaves(node["second"])
+
+    assert sorted(leaves(layout["layout"])) == sorted(panels)
+    topics = set()
+    for pid, cfg in panels.items():
+        if pid.startswith("Image!"):
+            topics.add(cfg["imageMode"]["imageTopic"])
+        elif pid.startswith("Plot!"):
+            topics.update(p["value"].split(".")[0] for p in cfg["paths"])
+        elif pid.startswith("3D!"):
+            topics.update(cfg["topics"])
+    cameras = {t for t in topics if t.startswith("/camera/")}
+    assert cameras == {"/camera/head", "/camera/left_wrist", "/camera/right_wrist"}
+    assert topics - cameras <= set(TOPIC_SCHEMAS)
+    assert {"/tf", "/state/joints", "/command/joints"} <= topics
