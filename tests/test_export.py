@@ -591,3 +591,17 @@ def test_the_foxglove_layout_shows_recorded_topics() -> None:
     assert cameras == {"/camera/head", "/camera/left_wrist", "/camera/right_wrist"}
     assert topics - cameras <= set(TOPIC_SCHEMAS)
     assert {"/tf", "/state/joints", "/command/joints"} <= topics
+
+
+def test_image_stats_from_channel_histograms_equal_the_pixel_by_pixel_ones() -> None:
+    rng = np.random.default_rng(3)
+    frames = rng.integers(20, 230, size=(7, 30, 40, 3), dtype=np.uint8)
+    frames[0, 0, 0] = [0, 255, 7]
+    fast = lerobot_stats.image_stats(frames)
+    slow = lerobot_stats._image_stats_reference(frames)
+    assert list(fast) == list(slow)
+    for key in fast:
+        np.testing.assert_allclose(fast[key], slow[key], rtol=1e-12, atol=1e-12, err_msg=key)
+    flat = lerobot_stats.image_stats(np.full((1, 2, 2, 3), 9, dtype=np.uint8))
+    assert flat["min"].ravel().tolist() == [9 / 255] * 3
+    np.testing.assert_allclose(flat["q50"].ravel(), [9 / 255] * 3, rtol=1e-9)

@@ -18,6 +18,7 @@ quantiles, as LeRobot's aggregation does.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from typing import Final
 
@@ -33,32 +34,45 @@ _EDGE_PAD: Final[float] = 1e-10
 Stats = dict[str, npt.NDArray[np.generic]]
 
 
+def _histogram_quantiles(
+    hist: npt.NDArray[np.generic], edges: npt.NDArray[np.float64], n: int
+) -> list[float]:
+    """The :data:`QUANTILES` of ``n`` values counted in ``hist`` over ``edges``."""
+    cum = np.cumsum(hist)
+    out = []
+    for q in QUANTILES:
+        target = q * n
+        i = int(np.searchsorted(cum, target))
+        if i == 0:
+            v = edges[0]
+        elif i >= cum.size:
+            v = edges[-1]
+        else:
+            in_bin = cum[i] - cum[i - 1]
+            v = (
+                edges[i]
+                if in_bin == 0
+                else edges[i] + (target - cum[i - 1]) / in_bin * (edges[i + 1] - edges[i])
+            )
+        out.append(float(v))
+    return out
+
+
+def _edges(lo: float, hi: float) -> npt.NDArray[np.float64]:
+    return np.linspace(lo - _EDGE_PAD, hi + _EDGE_PAD, HISTOGRAM_BINS + 1)
+
+
 def _quantiles_from_histogram(
     values: npt.NDArray[np.float64],
 ) -> dict[str, npt.NDArray[np.float64]]:
     """Histogram quantiles per column of ``values`` (N, D), N >= 2."""
     n, d = values.shape
-    lo = values.min(axis=0) - _EDGE_PAD
-    hi = values.max(axis=0) + _EDGE_PAD
+    lo, hi = values.min(axis=0), values.max(axis=0)
     out = {key: np.empty(d, dtype=np.float64) for key in QUANTILE_KEYS}
     for j in range(d):
-        edges = np.linspace(lo[j], hi[j], HISTOGRAM_BINS + 1)
+        edges = _edges(float(lo[j]), float(hi[j]))
         hist, _ = np.histogram(values[:, j], bins=edges)
-        cum = np.cumsum(hist)
-        for q, key in zip(QUANTILES, QUANTILE_KEYS, strict=True):
-            target = q * n
-            i = int(np.searchsorted(cum, target))
-            if i == 0:
-                v = edges[0]
-            elif i >= cum.size:
-                v = edges[-1]
-            else:
-                in_bin = cum[i] - cum[i - 1]
-                v = (
-                    edges[i]
-                    if in_bin == 0
-                    else edges[i] + (target - cum[i - 1]) / in_bin * (edges[i + 1] - edges[i])
-                )
+        for key, v in zip(QUANTILE_KEYS, _histogram_quantiles(hist, edges, n), strict=True):
             out[key][j] = v
     return out
 
@@ -99,11 +113,44 @@ def feature_stats(values: npt.NDArray[np.generic]) -> Stats:
 
 
 def image_stats(frames_hwc: npt.NDArray[np.uint8]) -> Stats:
-    """Per-channel stats of sampled frames ``(S, H, W, 3)`` uint8, in [0, 1], shape (3, 1, 1)."""
+    """Per-channel stats of sampled frames ``(S, H, W, 3)`` uint8, in [0, 1], shape (3, 1, 1).
+
+    From each channel's 256-value histogram: the same numbers as over the pixels one by one
+    (the 5,000-bin quantile histogram is filled with the counts), in a fraction of the time.
+    """
     if frames_hwc.ndim != 4 or frames_hwc.shape[-1] != 3 or frames_hwc.shape[0] == 0:
         raise ValueError(f"frames of shape {frames_hwc.shape}: expected (S, H, W, 3), S >= 1")
-    pixels = frames_hwc.reshape(-1, 3)
-    raw = _column_stats(pixels, frames_hwc.shape[0])
+    levels = np.arange(256, dtype=np.float64)
+    per_channel: dict[str, list[float]] = {key: [] for key in STAT_KEYS if key != "count"}
+    for c in range(3):
+        counts = np.bincount(frames_hwc[..., c].ravel(), minlength=256).astype(np.float64)
+        n = int(counts.sum())
+        present = np.flatnonzero(counts)
+        lo, hi = float(present[0]), float(present[-1])
+        mean = float((counts * levels).sum() / n)
+        per_channel["min"].append(lo)
+        per_channel["max"].append(hi)
+        per_channel["mean"].append(mean)
+        per_channel["std"].append(math.sqrt(float((counts * (levels - mean) ** 2).sum() / n)))
+        if n < 2:
+            qs = [mean] * len(QUANTILE_KEYS)
+        else:
+            edges = _edges(lo, hi)
+            hist, _ = np.histogram(levels[present], bins=edges, weights=counts[present])
+            qs = _histogram_quantiles(hist, edges, n)
+        for key, v in zip(QUANTILE_KEYS, qs, strict=True):
+            per_channel[key].append(v)
+    out: Stats = {
+        key: (np.asarray(values, dtype=np.float64) / 255.0).reshape(3, 1, 1)
+        for key, values in per_channel.items()
+    }
+    out["count"] = np.array([frames_hwc.shape[0]], dtype=np.int64)
+    return {key: out[key] for key in STAT_KEYS}
+
+
+def _image_stats_reference(frames_hwc: npt.NDArray[np.uint8]) -> Stats:
+    """:func:`image_stats` over the pixels one by one (slow; the tests compare the two)."""
+    raw = _column_stats(frames_hwc.reshape(-1, 3), frames_hwc.shape[0])
     return {
         key: value if key == "count" else (value.astype(np.float64) / 255.0).reshape(3, 1, 1)
         for key, value in raw.items()
