@@ -1,4 +1,4 @@
-"""Export benchmark: prints ONE JSON object.
+"""Export benchmark: prints ONE JSON object (``load_avg_1min`` says how busy the machine was).
 
 Records a few synthetic episodes with the real Recorder (28 joints at 100 Hz, /tf at 20 Hz,
 cameras at 15 Hz with moving, textured 320x240 JPEG images, so the AV1 encoder has real work),
@@ -48,17 +48,19 @@ class TexturedImages:
         return bytes(simplejpeg.encode_jpeg(img, quality=85, colorspace="RGB"))
 
 
-def _run(episodes: list[Path], out: Path, **kw: Any) -> dict[str, Any]:
+def _run(
+    episodes: list[Path], out: Path, threads: int | None = None, workers: int = 1, **kw: Any
+) -> dict[str, Any]:
     t = time.perf_counter()
-    result = export(episodes, out, ExportOptions(), **kw)
+    result = export(episodes, out, ExportOptions(encoder_threads=threads), workers=workers, **kw)
     wall = time.perf_counter() - t
-    workers = kw.get("workers", 1)
     return {
         "wall_s": round(wall, 2),
         "frames": result.frames,
         "frames_per_s": round(result.frames / wall, 1),
         "frames_per_s_per_worker": round(result.frames / wall / workers, 1),
         "workers": workers,
+        "encoder_threads": threads or "auto",
     }
 
 
@@ -88,7 +90,10 @@ def main() -> int:
             for i in range(n_eps)
         ]
         record_s = time.perf_counter() - t
-        one = _run(eps, root / "w1", workers=1)
+        # one worker with one encoder thread is the per-worker rate; --workers 1 itself lets the
+        # encoder use every CPU; with 2 workers each encoder has one thread (what export does)
+        one = _run(eps, root / "w1", threads=1)
+        one_auto = _run(eps, root / "w1auto")
         two = _run(eps, root / "w2", workers=2)
         report: dict[str, Any] = {
             "benchmark": "export",
@@ -106,15 +111,19 @@ def main() -> int:
                 sum(p.stat().st_size for p in (root / "w1").rglob("*") if p.is_file()) / 1e6, 2
             ),
             "workers_1": one,
+            "workers_1_encoder_auto": one_auto,
             "workers_2": two,
             "speedup_1_to_2_workers": round(one["wall_s"] / two["wall_s"], 2),
+            "speedup_vs_one_process_auto_threads": round(one_auto["wall_s"] / two["wall_s"], 2),
         }
         if args.ray:
             import ray
 
             ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
             try:
-                report["ray_2_cpus"] = _run(eps, root / "ray", use_ray=True)
+                ray_run = _run(eps, root / "ray", threads=1, use_ray=True)
+                ray_run["workers"] = "ray, 2 CPUs"
+                report["ray_2_cpus"] = ray_run
             finally:
                 ray.shutdown()
     print(json.dumps(report, indent=2))

@@ -1133,7 +1133,6 @@ def export(
             + "; one dataset holds one robot"
         )
     for h in headers:
-        resolve_task(h, opts.task)
         if h.cameras != headers[0].cameras:
             raise RecordingError(
                 f"{h.path} has cameras {h.cameras or 'none'}, {headers[0].path} has "
@@ -1146,6 +1145,7 @@ def export(
             why = "no outcome recorded" if h.success is None else "outcome: not a success"
             left_out.append({"file": str(h.path), "reason": why})
         else:
+            resolve_task(h, opts.task)  # an episode left out needs no task text
             keep.append(h.path)
     if not keep:
         raise RecordingError(
@@ -1153,8 +1153,8 @@ def export(
         )
     writer = DatasetWriter(out, opts.fps, overwrite=overwrite)
     n_workers = default_workers() if workers is None else max(1, workers)
-    if opts.encoder_threads is None and not use_ray and n_workers > 1 and len(keep) > 1:
-        # the worker processes are the parallelism; one encoder thread each keeps them fair
+    if opts.encoder_threads is None and (use_ray or (n_workers > 1 and len(keep) > 1)):
+        # the workers (or Ray tasks) are the parallelism; one encoder thread each keeps them fair
         opts = dataclasses.replace(opts, encoder_threads=1)
     shards = _iter_ray(keep, opts, ray_address) if use_ray else _iter_local(keep, opts, n_workers)
     with writer, contextlib.closing(shards):
