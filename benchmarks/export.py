@@ -60,7 +60,8 @@ def _run(
         "frames_per_s": round(result.frames / wall, 1),
         "frames_per_s_per_worker": round(result.frames / wall / workers, 1),
         "workers": workers,
-        "encoder_threads": threads or "auto",
+        # export gives each encoder one thread when several workers run
+        "encoder_threads": threads or (1 if workers > 1 or kw.get("use_ray") else "auto"),
     }
 
 
@@ -123,6 +124,7 @@ def main() -> int:
             try:
                 ray_run = _run(eps, root / "ray", threads=1, use_ray=True)
                 ray_run["workers"] = "ray, 2 CPUs"
+                ray_run["frames_per_s_per_worker"] = round(ray_run["frames_per_s"] / 2, 1)
                 report["ray_2_cpus"] = ray_run
             finally:
                 ray.shutdown()
