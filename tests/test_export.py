@@ -605,3 +605,29 @@ def test_image_stats_from_channel_histograms_equal_the_pixel_by_pixel_ones() -> 
     flat = lerobot_stats.image_stats(np.full((1, 2, 2, 3), 9, dtype=np.uint8))
     assert flat["min"].ravel().tolist() == [9 / 255] * 3
     np.testing.assert_allclose(flat["q50"].ravel(), [9 / 255] * 3, rtol=1e-9)
+
+
+def test_files_roll_over_at_their_size_limits_as_lerobot_lays_them_out(
+    episodes: list[Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from mirrorlimb import lerobot_export
+
+    # limits of a few bytes: every episode starts a new data file and a new video file
+    monkeypatch.setattr(lerobot_export, "DATA_FILES_SIZE_IN_MB", 1e-6)
+    monkeypatch.setattr(lerobot_export, "VIDEO_FILES_SIZE_IN_MB", 1e-6)
+    out = tmp_path / "ds"
+    export(episodes, out, ExportOptions(fps=FPS), workers=1)
+    rows = _episodes_rows(out)
+    key = "videos/observation.images.head"
+    assert [(r["data/chunk_index"], r["data/file_index"]) for r in rows] == [(0, 0), (0, 1)]
+    assert [(r[f"{key}/chunk_index"], r[f"{key}/file_index"]) for r in rows] == [(0, 0), (0, 1)]
+    assert [r[f"{key}/from_timestamp"] for r in rows] == [0.0, 0.0]
+    assert [r["dataset_from_index"] for r in rows] == [0, rows[0]["length"]]
+    for r in rows:
+        f = r[f"{key}/file_index"]
+        data = pq.read_table(out / f"data/chunk-000/file-{f:03d}.parquet")
+        assert data.column("episode_index").to_pylist() == [r["episode_index"]] * r["length"]
+        assert data.column("index")[0].as_py() == r["dataset_from_index"]
+        with av.open(str(out / f"videos/observation.images.head/chunk-000/file-{f:03d}.mp4")) as v:
+            assert sum(1 for _ in v.decode(video=0)) == r["length"]
+            assert r[f"{key}/to_timestamp"] == pytest.approx(r["length"] / FPS)

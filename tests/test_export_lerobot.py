@@ -23,18 +23,22 @@ FPS = 30
 
 
 @pytest.fixture(scope="module")
-def exported(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def episodes(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
     require(
         importlib.util.find_spec("lerobot") is not None,
         "lerobot not installed (scripts/setup --test installs it)",
     )
     d = tmp_path_factory.mktemp("episodes")
-    eps = [
+    return [
         write_episode(d, duration_s=1.0, outcome={"success": True}),
         write_episode(d, duration_s=1.5, task="stack the cubes"),
     ]
+
+
+@pytest.fixture(scope="module")
+def exported(episodes: list[Path], tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("export") / "ds"
-    export(eps, out, ExportOptions(fps=FPS), workers=1)
+    export(episodes, out, ExportOptions(fps=FPS), workers=1)
     return out
 
 
@@ -124,3 +128,25 @@ def test_lerobot_reads_only_some_episodes(exported: Path, offline: None) -> None
     assert int(first["episode_index"]) == 1 and int(first["frame_index"]) == 0
     red = float(first["observation.images.head"][0].mean()) * 255
     assert abs(red - red_level(0)) < 4  # episode 1's own first image, not episode 0's
+
+
+def test_lerobot_reads_episodes_spread_over_several_files(
+    episodes: list[Path], offline: None, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from mirrorlimb import lerobot_export
+
+    monkeypatch.setattr(lerobot_export, "DATA_FILES_SIZE_IN_MB", 1e-6)
+    monkeypatch.setattr(lerobot_export, "VIDEO_FILES_SIZE_IN_MB", 1e-6)
+    out = tmp_path / "split"
+    export(episodes, out, ExportOptions(fps=FPS), workers=1)
+    assert (out / "videos/observation.images.head/chunk-000/file-001.mp4").exists()
+    ds = LeRobotDataset("mirrorlimb/split", root=out)
+    first_of_second = int(ds.meta.episodes[1]["dataset_from_index"])
+    item = ds[first_of_second]
+    assert int(item["episode_index"]) == 1 and int(item["frame_index"]) == 0
+    red = float(item["observation.images.head"][0].mean()) * 255
+    assert abs(red - red_level(0)) < 4
+    last = ds[len(ds) - 1]
+    assert tuple(last["observation.images.head"].shape) == (3, 64, 64)
