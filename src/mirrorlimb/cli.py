@@ -22,6 +22,7 @@ SUBCOMMANDS: dict[str, str] = {
     "replay": "re-run a recorded episode through the pipeline (--check compares commands)",
     "info": "summarise a recorded episode, or a folder of them",
     "report": "write an HTML report with figures of a recorded episode",
+    "export": "export episodes to one LeRobot v3.0 dataset (parquet + AV1 video)",
     "cert": "show (and create if needed) the TLS certificate the headset page uses",
     "doctor": "check this machine: certificate, ports, offscreen rendering, page packages",
     "robots": "list the robot definitions",
