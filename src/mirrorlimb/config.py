@@ -71,6 +71,24 @@ class ServerConfig:
     ping_timeout_s: float = _f(
         20.0, lo=1.0, hi=300.0, doc="a client silent this long after a ping is dropped"
     )
+    scene_rate_hz: float = _f(
+        60.0, lo=0.0, hi=240.0, doc="scene body poses sent to the page per second; 0 = no scene"
+    )
+    scene_max_triangles: int = _f(
+        100_000, lo=1000, hi=5_000_000, doc="triangle budget of the scene GLB sent to the page"
+    )
+    scene_placement: str = _f(
+        "overlay",
+        choices=("overlay", "front"),
+        doc="overlay: the robot's wrist drawn at the operator's hand on engage; "
+        "front: the scene stands in front of the operator",
+    )
+    scene_front_distance_m: float = _f(
+        1.2, lo=0.0, hi=20.0, doc="front placement: robot base this far ahead of the operator"
+    )
+    scene_front_yaw_deg: float = _f(
+        180.0, lo=-360.0, hi=360.0, doc="front placement: robot heading; 180 = facing the operator"
+    )
 
 
 @dataclass(frozen=True)

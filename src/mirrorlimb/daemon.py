@@ -44,8 +44,10 @@ from mirrorlimb.errors import ConfigError, MirrorlimbError
 from mirrorlimb.pipeline import STAGES, Pipeline, TickInfo
 from mirrorlimb.record import Recorder
 from mirrorlimb.robots import Robot, load_robot
+from mirrorlimb.scene_export import BodyPoses, load_or_export_scene
 from mirrorlimb.teleop import Event
 from mirrorlimb.transport import tls
+from mirrorlimb.transport.scene import SceneChannel
 from mirrorlimb.transport.streams import InputHub, RateLimitedLog
 from mirrorlimb.transport.udp import UdpHandReceiver
 from mirrorlimb.transport.web import WebServer
@@ -260,6 +262,14 @@ class Daemon:
         )
         self.recorder.pacer = self.control.pacer
         self.web: WebServer | None = None
+        self.scene: SceneChannel | None = None
+        self.scene_poses: BodyPoses | None = None
+        # (flag bit, arm teleop) for the scene-poses header, read after every tick
+        self._engage_bits = [
+            (1 << i, self.pipeline.arms[side].teleop)
+            for i, side in enumerate(("left", "right"))
+            if side in self.pipeline.arms
+        ]
         self.udp: UdpHandReceiver | None = None
         self._cpus_before: frozenset[int] | None = None
         self.cert: tls.CertInfo | None = None
@@ -301,7 +311,11 @@ class Daemon:
             on_engage=self._api_engage,
         )
         self.web.pacer = self.control.pacer
+        if cfg.server.scene_rate_hz > 0:
+            await self._attach_scene(self.web)
         await self.web.start()
+        if self.scene is not None:
+            await self.scene.start()
         self.udp = UdpHandReceiver(cfg.udp, self.hub, token=self.token)
         try:
             await self.udp.start()
@@ -323,6 +337,36 @@ class Daemon:
         if self.record_on_start:
             await asyncio.to_thread(self._record_action, "start")
         self._banner()
+
+    async def _attach_scene(self, web_server: WebServer) -> None:
+        """Export the scene (cached per model) and attach its GLB route and pose stream."""
+        cfg = self.cfg
+        sim = self.pipeline.sim
+        cache = Path(cfg.sim.mesh_cache_dir) / "scenes" if cfg.sim.mesh_cache_dir else None
+        export = await asyncio.to_thread(
+            load_or_export_scene,
+            sim.model,
+            cache_dir=cache,
+            max_triangles=cfg.server.scene_max_triangles,
+            ee_sites={arm.name: arm.ee_frame for arm in self.robot.arms},
+        )
+        self.scene_poses = BodyPoses(sim.data.xpos, sim.data.xquat, export.body_ids)
+        self.scene_poses.publish(0, sim.time_s)
+        self.scene = SceneChannel(
+            web_server,
+            export,
+            self.scene_poses,
+            rate_hz=cfg.server.scene_rate_hz,
+            extra_info={
+                "robot": self.robot.name,
+                "motion_scale": cfg.teleop.motion_scale,
+                "placement": {
+                    "mode": cfg.server.scene_placement,
+                    "front_distance_m": cfg.server.scene_front_distance_m,
+                    "front_yaw_deg": cfg.server.scene_front_yaw_deg,
+                },
+            },
+        )
 
     def _isolate_control_cpu(self) -> None:
         """With two or more CPUs, keep one for the control thread: this (event loop) thread,
@@ -393,6 +437,8 @@ class Daemon:
 
     async def shutdown(self) -> None:
         """Stop input, stop the loop, finish the episode (idempotent)."""
+        if self.scene is not None:
+            await self.scene.close()
         if self.web is not None:
             await self.web.close()
         if self.udp is not None:
@@ -481,6 +527,13 @@ class Daemon:
     # -- status -------------------------------------------------------------------------------
 
     def _after_tick(self, info: TickInfo) -> None:
+        poses = self.scene_poses
+        if poses is not None:
+            flags = 0
+            for bit, teleop in self._engage_bits:
+                if teleop.intent.engaged:
+                    flags |= bit
+            poses.publish(info.t_ns, float(self.pipeline.sim.data.time), flags)
         if self.recorder.recording:  # images only while an episode is open
             self.cameras.offer(info.t_ns, self.pipeline.sim.data)
         # refresh the published robot state at 10 Hz, on the control thread (no data race)
@@ -532,6 +585,7 @@ class Daemon:
             "recording": recording,
             "cameras": self.cameras.stats(),
             "robot_state": self._robot_state,
+            "scene": self.scene.snapshot() if self.scene is not None else None,
         }
 
     # -- viewer ---------------------------------------------------------------------------------

@@ -86,6 +86,8 @@ HEADLESS_CHROMIUM_ARGS: tuple[str, ...] = (
 VENDOR_DIRS: dict[str, str] = {
     "socket.io-client": "socket.io-client/dist",
     "iwer": "iwer/build",
+    "three": "three/build",
+    "three-addons": "three/examples/jsm",
 }
 EVENT_HANDLE = "controller-data"
 EVENT_HAND = "hand-data"
@@ -192,6 +194,8 @@ class WebServer:
         self._latest_task: asyncio.Task[None] | None = None
         #: set by the daemon: periodic work here waits for room between control ticks
         self.pacer: TickPacer | None = None
+        #: called with a client's sid when it disconnects (e.g. transport.scene)
+        self.disconnect_hooks: list[Callable[[str], None]] = []
         self._closed = False
         # Last sender timestamp (Unix ms) per stream, for the latest-frame documents.
         self._last_timestamp_ms = {STREAM_HANDLE: 0, STREAM_HAND: 0}
@@ -274,6 +278,11 @@ class WebServer:
     def controller_sid(self) -> str | None:
         return self._controller
 
+    @property
+    def client_sids(self) -> frozenset[str]:
+        """The connected (authenticated) Socket.IO clients."""
+        return frozenset(self._clients)
+
     # ------------------------------------------------------------------ auth
 
     def _token_ok(self, given: object) -> bool:
@@ -305,7 +314,7 @@ class WebServer:
                 )
         response = await handler(request)
         if request.path.startswith("/api/"):
-            response.headers["Cache-Control"] = "no-store"
+            response.headers.setdefault("Cache-Control", "no-store")
         return response
 
     # ------------------------------------------------------------------ routes
@@ -530,6 +539,8 @@ class WebServer:
 
     async def _sio_disconnect(self, sid: str, reason: Any = None) -> None:
         self._clients.pop(sid, None)
+        for hook in self.disconnect_hooks:
+            hook(sid)
         if self._controller == sid:
             self._controller = None
             if self._clients:
