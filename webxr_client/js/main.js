@@ -2,6 +2,7 @@
 // Reads the token from ?token= in its own URL; ?emulate=1 installs the iwer WebXR emulator.
 import { io } from '/vendor/socket.io-client/socket.io.esm.min.js';
 import { XrStreamer } from './xr.js';
+import { SceneView } from './scene.js';
 
 const params = new URLSearchParams(location.search);
 const token = params.get('token') || '';
@@ -43,6 +44,12 @@ function render() {
   document.body.dataset.connected = String(state.connected);
   document.body.dataset.role = state.role || '';
   document.body.dataset.inXr = String(!!(xr && xr.inSession));
+  const sc = state.scene;
+  $('scene-state').textContent = !sc ? 'waiting for the daemon'
+    : sc.error ? `error: ${sc.error}`
+    : sc.loaded ? `${sc.bodies} bodies, ${sc.triangles} triangles, ${sc.placement}${sc.placed ? ` (placed: ${sc.placed})` : ''}`
+    : 'loading…';
+  document.body.dataset.sceneLoaded = String(!!(sc && sc.loaded));
 }
 
 const socket = io({
@@ -70,6 +77,19 @@ socket.on('connect_error', (err) => {
 });
 socket.on('role', (msg) => { state.role = msg && msg.role; render(); });
 
+// The simulated scene: geometry once, poses as they come (every client, controller or observer).
+const place = params.get('place');
+const view = new SceneView({
+  token,
+  placement: place === 'overlay' || place === 'front' ? place : null,
+  antialias: params.get('aa') !== '0',
+  onState: (s) => { state.scene = s; render(); },
+});
+window.__scene = view;
+socket.on('connect', () => socket.emit('scene-subscribe'));
+socket.on('scene-info', (info) => { view.setInfo(info); });
+socket.on('scene-poses', (buf) => view.onPoses(buf));
+
 function send(event, frame) {
   // Only fresh frames: nothing is queued while disconnected (volatile, and checked here).
   if (!socket.connected || state.role !== 'controller') return false;
@@ -77,7 +97,7 @@ function send(event, frame) {
   return true;
 }
 
-const streamer = new XrStreamer({ send, mode, onState: (s) => { state.xr = s; render(); } });
+const streamer = new XrStreamer({ send, mode, view, onState: (s) => { state.xr = s; render(); } });
 window.__streamer = streamer;
 
 async function api(path, body) {
@@ -142,6 +162,13 @@ async function main() {
       $('xr-error').textContent = err.message;
     }
   });
+  $('placement').addEventListener('change', () => {
+    const v = $('placement').value;
+    view.placementOverride = v || null;
+    view.requestPlacement();
+    render();
+  });
+  $('replace').addEventListener('click', () => view.requestPlacement());
   for (const arm of ['left', 'right']) {
     $(`engage-${arm}`).addEventListener('click', async () => {
       try {

@@ -1,12 +1,15 @@
 // The immersive session: samples input every XR frame and hands finished frames to `send`.
-// Draws nothing: it clears a transparent base layer, which a session needs before it delivers
+// With a `view` (scene.js) the view renders the session (three.js owns the XR layer and the
+// frame loop and calls sample() first in every frame); without one, or when the view cannot
+// render, this clears a transparent base layer, which a session needs before it delivers
 // frames. Passthrough ('immersive-ar') where supported, so the operator sees the room.
 import { encodeController, encodeHand } from './wire.js';
 
 export class XrStreamer {
   /**
    * @param {{send: (event: string, frame: object) => boolean, onState: (s: object) => void,
-   *          mode: () => string}} hooks  mode() returns 'controllers' or 'hands'
+   *          mode: () => string, view?: object}} hooks  mode() returns 'controllers' or
+   *          'hands'; view: a SceneView that renders the session
    */
   constructor(hooks) {
     this.hooks = hooks;
@@ -18,7 +21,9 @@ export class XrStreamer {
     this.seq = { 'controller-data': 0, 'hand-data': 0 };
     this.sent = { 'controller-data': 0, 'hand-data': 0 };
     this.tracking = 'none';
+    this.viewRenders = false;
     this._onFrame = this._onFrame.bind(this);
+    this.sample = this.sample.bind(this);
   }
 
   static async sessionType() {
@@ -36,14 +41,29 @@ export class XrStreamer {
     });
     this.session = session;
     this.sessionType = type;
-    const canvas = document.createElement('canvas');
-    const gl = canvas.getContext('webgl2', { xrCompatible: true, alpha: true })
-      || canvas.getContext('webgl', { xrCompatible: true, alpha: true });
-    if (!gl) throw new Error('no WebGL context for the XR layer');
-    this.gl = gl;
-    session.updateRenderState({ baseLayer: new XRWebGLLayer(session, gl, { alpha: true }) });
     await this._referenceSpace();
+    const view = this.hooks.view;
+    this.viewRenders = false;
+    if (view) {
+      try {
+        this.viewRenders = await view.attach(session, type, this.refSpaceType);
+      } catch (err) {
+        console.warn('scene view cannot render; the session draws nothing', err);
+      }
+    }
+    if (this.viewRenders) {
+      view.onFrame = this.sample;
+      view.setReferenceSpace(this.refSpace);
+    } else {
+      const canvas = document.createElement('canvas');
+      const gl = canvas.getContext('webgl2', { xrCompatible: true, alpha: true })
+        || canvas.getContext('webgl', { xrCompatible: true, alpha: true });
+      if (!gl) throw new Error('no WebGL context for the XR layer');
+      this.gl = gl;
+      session.updateRenderState({ baseLayer: new XRWebGLLayer(session, gl, { alpha: true }) });
+    }
     session.addEventListener('end', () => {
+      if (this.viewRenders) view.detach();
       this.session = null;
       this.refSpace = null;
       this._state();
@@ -52,7 +72,7 @@ export class XrStreamer {
       this.visible = session.visibilityState !== 'hidden';
       this._state();
     });
-    session.requestAnimationFrame(this._onFrame);
+    if (!this.viewRenders) session.requestAnimationFrame(this._onFrame);
     this._state();
   }
 
@@ -75,6 +95,7 @@ export class XrStreamer {
       if (this.session === session) this._referenceSpace().catch(() => {});
     });
     this.refSpace = space;
+    if (this.viewRenders) this.hooks.view.setReferenceSpace(space);
   }
 
   _clear(session) {
@@ -87,9 +108,14 @@ export class XrStreamer {
   }
 
   _onFrame(t, frame) {
+    frame.session.requestAnimationFrame(this._onFrame);
+    this._clear(frame.session);
+    this.sample(t, frame);
+  }
+
+  /** Sample the input sources of this XR frame and send one frame (called once per frame). */
+  sample(t, frame) {
     const session = frame.session;
-    session.requestAnimationFrame(this._onFrame);
-    this._clear(session);
     const ref = this.refSpace;
     if (!ref || !this.visible || document.visibilityState === 'hidden') return;
     const mode = this.hooks.mode();
