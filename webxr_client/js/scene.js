@@ -7,11 +7,11 @@
 // geometry into one mesh, the floor into another (hidden in passthrough). Colours become vertex
 // colours; faces are shaded flat (the GLB has no normals).
 //
-// Object tree:  scene > placement (where the scene stands for the operator: overlay or front)
-//                      > robotFrame (fixed robot -> WebXR rotation, frames.js)
-//                      > bones (one per body, robot-frame poses) + static meshes
-// The skinned mesh itself sits at the scene root (identity), since its bones carry the whole
-// transform.
+// Object tree:  scene > content > placement (where the scene stands for the operator: overlay
+//                                  or front)
+//                                > robotFrame (fixed robot -> WebXR rotation, frames.js)
+//                                > bones (one per body, robot-frame poses) + static meshes
+//                      > content > skinned mesh (identity: its bones carry the whole transform)
 import {
   AmbientLight, Bone, BufferAttribute, BufferGeometry, Color, DirectionalLight, Group,
   HemisphereLight, Matrix4, Mesh, MeshLambertMaterial, Quaternion, Scene, Skeleton, SkinnedMesh,
@@ -124,6 +124,9 @@ export class SceneView {
     this._placed = false;
     this._chordDown = false;
     this.placedWith = null;
+    this.anchor = null; // {side, position} of the last overlay placement (WebXR)
+    this.placements = 0;
+    this._readback = null;
     this.scene = new Scene();
     this.placement = new Group();
     this.placement.name = 'placement';
@@ -133,7 +136,11 @@ export class SceneView {
     this.robotFrame.matrixAutoUpdate = false;
     this.robotFrame.matrix.copy(webxrFromRobotMatrix());
     this.placement.add(this.robotFrame);
-    this.scene.add(this.placement);
+    // everything drawn of the simulation (hide it with content.visible = false)
+    this.content = new Group();
+    this.content.name = 'content';
+    this.content.add(this.placement);
+    this.scene.add(this.content);
     this.scene.add(new HemisphereLight(0xffffff, 0x404040, 2.0));
     this.scene.add(new AmbientLight(0xffffff, 0.4));
     const sun = new DirectionalLight(0xffffff, 1.6);
@@ -244,7 +251,7 @@ export class SceneView {
       mesh.name = `bodies-${key}`;
       mesh.frustumCulled = false; // bounds follow the bones, not the bind pose
       mesh.bind(skeleton, new Matrix4());
-      this.scene.add(mesh);
+      this.content.add(mesh);
       this.skinnedMeshes.push(mesh);
     }
     for (const [key, transparent] of [['static', false], ['staticT', true]]) {
@@ -377,6 +384,7 @@ export class SceneView {
           .makeTranslation(c.x, c.y, c.z)
           .multiply(_m.makeScale(s, s, s))
           .multiply(_m2.makeTranslation(-wrist.x, -wrist.y, -wrist.z));
+        this.anchor = { side, position: [c.x, c.y, c.z] };
         this._placedDone(`overlay:${side}`);
         return true;
       }
@@ -402,6 +410,7 @@ export class SceneView {
   }
 
   _placedDone(how) {
+    this.placements += 1;
     this.placement.matrixWorldNeedsUpdate = true;
     this._placed = true;
     this.placedWith = how;
@@ -468,11 +477,48 @@ export class SceneView {
       if (this._placeRequest && this._place(frame, this._placeRequest)) this._placeRequest = null;
     }
     this.renderer.render(this.scene, this.renderer.xr.getCamera());
+    if (this._readback) this._doReadback();
     const st = this.stats;
     st.calls = this.renderer.info.render.calls;
     st.triangles = this.renderer.info.render.triangles;
     st.frameMs[st.frames % STATS_N] = performance.now() - t0;
     st.frames += 1;
+  }
+
+  /**
+   * Read back the frame just drawn (tests): resolves to {width, height, drawn} (pixels with
+   * alpha > 0: in passthrough the clear colour is transparent) and, per side, whether the pixel
+   * where the drawn end effector projects in the first view is drawn.
+   */
+  readback() {
+    return new Promise((resolve) => { this._readback = resolve; });
+  }
+
+  _doReadback() {
+    const resolve = this._readback;
+    this._readback = null;
+    const gl = this.renderer.getContext();
+    const w = gl.drawingBufferWidth;
+    const h = gl.drawingBufferHeight;
+    const px = new Uint8Array(4 * w * h);
+    gl.bindFramebuffer(gl.FRAMEBUFFER, null);
+    gl.readPixels(0, 0, w, h, gl.RGBA, gl.UNSIGNED_BYTE, px);
+    let drawn = 0;
+    for (let i = 3; i < px.length; i += 4) if (px[i] > 0) drawn += 1;
+    const cams = this.renderer.xr.getCamera().cameras;
+    const atEndEffector = {};
+    for (const side of SIDES) {
+      const ee = this.drawnEndEffector(side);
+      const cam = cams[0];
+      if (!ee || !cam) continue;
+      const ndc = new Vector3().fromArray(ee.position).project(cam);
+      const vp = cam.viewport; // in framebuffer pixels
+      const x = Math.round(vp.x + ((ndc.x + 1) / 2) * vp.z);
+      const y = Math.round(vp.y + ((ndc.y + 1) / 2) * vp.w);
+      const inside = x >= 0 && y >= 0 && x < w && y < h && Math.abs(ndc.z) <= 1;
+      atEndEffector[side] = { x, y, inside, drawn: inside && px[4 * (y * w + x) + 3] > 0 };
+    }
+    resolve({ width: w, height: h, drawn, atEndEffector });
   }
 
   /** Render statistics for tests and benchmarks (percentiles over the last frames). */
