@@ -1,7 +1,8 @@
 """The scene in the headset page: rendering cost, pose-stream bandwidth and latency.
 
 Usage: python benchmarks/scene_render.py [--quick] [--robot g1_dex] [--seconds S]
-       [--no-antialias] [--width W --height H] [--max-triangles N]   (prints one JSON object)
+       [--no-antialias] [--width W --height H] [--max-triangles N]
+       [--client browser|python]   (prints one JSON object)
 
 A real daemon (robot in MuJoCo, control loop, TLS, Socket.IO, ``server.scene_rate_hz`` = 60)
 runs on 127.0.0.1 in a thread of this process; the real page runs in headless chromium with
@@ -103,6 +104,61 @@ class DaemonThread:
         self.thread.join(timeout=5)
 
 
+def run_python(args: argparse.Namespace) -> dict[str, Any]:
+    """A python-socketio subscriber instead of the page: the stream alone (no rendering)."""
+    import ssl
+
+    import aiohttp
+    import numpy as np
+    import socketio
+
+    with tempfile.TemporaryDirectory() as tmp:
+        dt = DaemonThread(args.robot, Path(tmp) / "rec", args.max_triangles)
+        try:
+            d = dt.daemon
+            assert d.web is not None and d.cert is not None and d.scene is not None
+            lat_ms: list[float] = []
+
+            async def client() -> float:
+                ctx = ssl.create_default_context(cafile=str(d.cert.path))  # type: ignore[union-attr]
+                conn = aiohttp.TCPConnector(ssl=ctx)
+                async with aiohttp.ClientSession(connector=conn) as http:
+                    sio = socketio.AsyncClient(http_session=http)
+                    measuring = False
+
+                    def on_poses(msg: bytes) -> None:
+                        if measuring:
+                            stamp = pose_stream.decode_poses(msg).stamp_unix_ms
+                            lat_ms.append(time.time() * 1e3 - stamp)
+
+                    sio.on("scene-poses", on_poses)
+                    url = f"https://127.0.0.1:{d.web.port}"  # type: ignore[union-attr]
+                    await sio.connect(url, auth={"token": TOKEN}, transports=["websocket"])
+                    await sio.emit("scene-subscribe")
+                    await asyncio.sleep(args.warmup)
+                    measuring = True
+                    t0 = time.monotonic()
+                    await asyncio.sleep(args.seconds)
+                    measuring = False
+                    await sio.disconnect()
+                    return time.monotonic() - t0
+
+            elapsed = asyncio.run(client())
+            lat = np.array(lat_ms)
+            return {
+                "robot": args.robot,
+                "client": "python-socketio (no rendering)",
+                "seconds": round(elapsed, 1),
+                "bodies": d.scene.poses.n,
+                "pose_messages_received_hz": round(len(lat) / elapsed, 1),
+                "pose_latency_ms_p50": _r(float(np.percentile(lat, 50))),
+                "pose_latency_ms_p99": _r(float(np.percentile(lat, 99))),
+                "message_payload_bytes": pose_stream.message_bytes(d.scene.poses.n),
+            }
+        finally:
+            dt.close()
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     from playwright.sync_api import sync_playwright
 
@@ -186,11 +242,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--width", type=int, default=960)
     ap.add_argument("--height", type=int, default=540)
     ap.add_argument("--no-antialias", action="store_true")
+    ap.add_argument("--client", choices=("browser", "python"), default="browser")
     ap.add_argument("--max-triangles", type=int, default=config.ServerConfig().scene_max_triangles)
     args = ap.parse_args(argv)
     if args.seconds is None:
         args.seconds = 5.0 if args.quick else 30.0
-    json.dump(run(args), sys.stdout, indent=1)
+    json.dump(run(args) if args.client == "browser" else run_python(args), sys.stdout, indent=1)
     print()
     return 0
 

@@ -59,7 +59,7 @@ FLOOR_NODE = "floor"
 # MuJoCo's default geom rgba: a geom with a material and this rgba shows the material's colour.
 _DEFAULT_RGBA = (0.5, 0.5, 0.5, 1.0)
 #: Bumped whenever the export's output changes, so cached files of older exports are not used.
-EXPORT_VERSION = 1
+EXPORT_VERSION = 2
 _SPHERE_SUBDIVISIONS = 2
 _ROUND_SECTIONS = 24
 

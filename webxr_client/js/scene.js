@@ -88,10 +88,23 @@ function mergeParts(parts, skinned) {
   return g;
 }
 
+// Fragments nearer to the eye than this are not drawn (overlay: the robot's own head and
+// torso stand around the operator's head and would block the view), m; shared by all materials.
+const NEAR_CUT = { value: 0 };
+const OVERLAY_NEAR_CUT_M = 0.35;
+
 function material(transparent) {
-  return new MeshLambertMaterial({
+  const m = new MeshLambertMaterial({
     vertexColors: true, flatShading: true, transparent, opacity: transparent ? 0.5 : 1,
   });
+  m.onBeforeCompile = (shader) => {
+    shader.uniforms.nearCut = NEAR_CUT;
+    shader.fragmentShader = shader.fragmentShader
+      .replace('void main() {', 'uniform float nearCut;\nvoid main() {')
+      .replace('#include <clipping_planes_fragment>',
+        '#include <clipping_planes_fragment>\n\tif ( length( vViewPosition ) < nearCut ) discard;');
+  };
+  return m;
 }
 
 export class SceneView {
@@ -411,6 +424,7 @@ export class SceneView {
 
   _placedDone(how) {
     this.placements += 1;
+    NEAR_CUT.value = how.startsWith('overlay') ? OVERLAY_NEAR_CUT_M : 0;
     this.placement.matrixWorldNeedsUpdate = true;
     this._placed = true;
     this.placedWith = how;

@@ -4,7 +4,9 @@ One aiohttp application on one TLS port serves
 
 - the page (``webxr_client/``) at ``/`` and the npm packages it imports under ``/vendor/``
   (``/vendor/socket.io-client/`` = socket.io-client's ``dist/``, ``/vendor/iwer/`` = iwer's
-  ``build/``), straight from ``webxr_client/node_modules``; the page itself needs no token;
+  ``build/``, ``/vendor/three/`` and ``/vendor/three-addons/`` = three's ``build/`` and
+  ``examples/jsm/``), straight from ``webxr_client/node_modules``; the page itself needs no
+  token;
 - Socket.IO (python-socketio, Engine.IO pings every ``ping_interval_s``): events
   ``controller-data`` (paper Table 2 + ``seq``) and ``hand-data`` (Table 1 + ``seq``), each a
   JSON object or a string holding one, in WebXR ``local-floor`` coordinates;
