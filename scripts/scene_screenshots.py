@@ -23,8 +23,10 @@ from mirrorlimb.daemon import Daemon
 from mirrorlimb.transport.web import HEADLESS_CHROMIUM_ARGS
 
 TOKEN = "screenshot-token"
-_HIDE_2D = "for (const e of document.querySelectorAll('body > h1, body > section, body > fieldset'))"
-_HIDE_2D += " e.style.visibility = 'hidden';"
+_HIDE_2D = (
+    "for (const e of document.querySelectorAll('body > h1, body > section, body > fieldset'))"
+    " e.style.visibility = 'hidden';"
+)
 
 
 def _daemon(robot: str, record_dir: Path) -> tuple[Daemon, asyncio.AbstractEventLoop]:
