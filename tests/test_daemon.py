@@ -76,7 +76,10 @@ async def test_engaged_controller_moves_wrist_then_release_holds(daemon: Daemon)
         # engage, move 5.8 cm over 1.5 s, keep holding 1 s to settle
         await op.run(_path({"right": delta}, 1.5, squeeze_until_s=2.8), duration_s=2.8)
         settled = _ee(daemon, "right")
-        assert np.linalg.norm(settled - (start + delta)) < 0.01
+        # the robot moves the operator's motion times the robot's motion scale (G1: 0.6)
+        scale = daemon.pipeline.motion_scale
+        assert scale == daemon.robot.definition.motion_scale < 1.0
+        assert np.linalg.norm(settled - (start + scale * delta)) < 0.01
         # release and keep moving the controller back: the robot holds
         await op.run(_path({"right": -delta}, 0.5, squeeze_until_s=-1.0), duration_s=1.0)
         held = _ee(daemon, "right")
@@ -120,8 +123,9 @@ async def test_both_arms_together(daemon: Daemon) -> None:
         await op.run(_path(deltas, 1.0, squeeze_until_s=2.2), duration_s=2.2)
     finally:
         await op.close()
+    scale = daemon.pipeline.motion_scale
     for side, d in deltas.items():
-        assert np.linalg.norm(_ee(daemon, side) - (start[side] + d)) < 0.01, side
+        assert np.linalg.norm(_ee(daemon, side) - (start[side] + scale * d)) < 0.01, side
 
 
 def _tip_gap(d: Daemon, side: str) -> float:
