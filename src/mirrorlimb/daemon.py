@@ -40,6 +40,8 @@ import numpy as np
 
 from mirrorlimb import __version__, config, priority
 from mirrorlimb.config import Config
+from mirrorlimb.control import feedback
+from mirrorlimb.control.feedback import ArmTargets, EdgeDetector, HapticLimiter
 from mirrorlimb.control.pipeline import STAGES, Pipeline, TickInfo
 from mirrorlimb.control.teleop import Event
 from mirrorlimb.episodes.writer import Recorder
@@ -48,9 +50,11 @@ from mirrorlimb.inputs.hub import InputHub
 from mirrorlimb.logs import RateLimitedLog
 from mirrorlimb.robots import Robot, load_robot
 from mirrorlimb.sim.cameras import CameraRig
+from mirrorlimb.sim.contacts import HandContacts
 from mirrorlimb.sim.scene_export import BodyPoses, load_or_export_scene
 from mirrorlimb.sim.viewer import Viewer
 from mirrorlimb.transport import tls
+from mirrorlimb.transport.feedback import FeedbackChannel
 from mirrorlimb.transport.scene import SceneChannel
 from mirrorlimb.transport.udp import UdpHandReceiver
 from mirrorlimb.transport.web import WebServer
@@ -58,6 +62,10 @@ from mirrorlimb.transport.web import WebServer
 log = logging.getLogger(__name__)
 
 NS = 1_000_000_000
+#: at most one haptic cue per side this often
+HAPTIC_MIN_INTERVAL_NS = 150_000_000
+#: hand-object contacts are checked every this many control ticks
+CONTACT_EVERY_TICKS = 4
 
 
 def _pct(values: np.ndarray, q: float) -> float:
@@ -273,6 +281,22 @@ class Daemon:
             for i, side in enumerate(("left", "right"))
             if side in self.pipeline.arms
         ]
+        # operator feedback (ghost target, HUD, haptics): buffers for the control thread
+        self._arm_sides: tuple[str, ...] = tuple(
+            s for s in ("left", "right") if s in self.pipeline.arms
+        )
+        self.arm_targets = ArmTargets(self._arm_sides)
+        self._arm_teleops = [self.pipeline.arms[s].teleop for s in self._arm_sides]
+        self._engaged_now = np.zeros(len(self._arm_sides), dtype=bool)
+        self._engage_edges = EdgeDetector(len(self._arm_sides))
+        self._hand_contacts = HandContacts(self.robot, self.pipeline.sim.model)
+        self._touching = np.zeros(len(self._hand_contacts.sides), dtype=bool)
+        self._contact_edges = EdgeDetector(len(self._hand_contacts.sides))
+        self.haptics = HapticLimiter(
+            tuple({*self._arm_sides, *self._hand_contacts.sides}), HAPTIC_MIN_INTERVAL_NS
+        )
+        self.feedback: FeedbackChannel | None = None
+        self._record_started_ns: int | None = None
         self.udp: UdpHandReceiver | None = None
         self._cpus_before: frozenset[int] | None = None
         self.cert: tls.CertInfo | None = None
@@ -320,6 +344,8 @@ class Daemon:
         await self.web.start()
         if self.scene is not None:
             await self.scene.start()
+        if self.feedback is not None:
+            await self.feedback.start()
         self.udp = UdpHandReceiver(cfg.udp, self.hub, token=self.token)
         try:
             await self.udp.start()
@@ -371,6 +397,7 @@ class Daemon:
                 },
             },
         )
+        self.feedback = FeedbackChannel(self.scene, self.arm_targets, self.hud_state)
 
     def _isolate_control_cpu(self) -> None:
         """With two or more CPUs, keep one for the control thread: this (event loop) thread,
@@ -441,6 +468,8 @@ class Daemon:
 
     async def shutdown(self) -> None:
         """Stop input, stop the loop, finish the episode (idempotent)."""
+        if self.feedback is not None:
+            await self.feedback.close()
         if self.scene is not None:
             await self.scene.close()
         if self.web is not None:
@@ -506,18 +535,22 @@ class Daemon:
             # file takes a few ms; the control loop waits that long once.
             with self.control.lock:
                 path = rec.start(metadata=self._episode_metadata())
+            self._record_started_ns = time.monotonic_ns()
+            self._haptic_all(feedback.RECORD_START)
             log.info("recording %s", path)
             return {"ok": True, "recording": True, "file": str(path)}
         if action == "stop":
             saved = rec.stop(final_metadata=self._final_metadata())
             if saved is None:
                 return {"ok": False, "error": "not recording"}
+            self._haptic_all(feedback.RECORD_STOP)
             self._episode_done(saved)
             return {"ok": True, "recording": False, "file": str(saved)}
         if action == "discard":
             if not rec.recording:
                 return {"ok": False, "error": "not recording"}
             rec.discard()
+            self._haptic_all(feedback.RECORD_STOP)
             return {"ok": True, "recording": False, "discarded": True}
         raise ValueError(f"unknown record action {action!r}: start, stop or discard")
 
@@ -573,6 +606,7 @@ class Daemon:
                 if teleop.intent.engaged:
                     flags |= bit
             poses.publish(info.t_ns, float(self.pipeline.sim.data.time), flags)
+        self._feedback_after_tick(info)
         if self.recorder.recording:  # images only while an episode is open
             self.cameras.offer(info.t_ns, self.pipeline.sim.data)
         # refresh the published robot state at 10 Hz, on the control thread (no data race)
@@ -580,6 +614,85 @@ class Daemon:
             self._robot_state = self._build_robot_state()
         if self._viewer.is_open and info.index % 2 == 0:
             self._sync_viewer()
+
+    def _feedback_after_tick(self, info: TickInfo) -> None:
+        """Targets for the ghost wrist, engage/release and contact-onset cues (control thread;
+        allocation-free apart from the rare cue)."""
+        p = self.pipeline
+        targets = self.arm_targets
+        for k, teleop in enumerate(self._arm_teleops):
+            intent = teleop.intent
+            self._engaged_now[k] = intent.engaged
+            targets.publish(
+                k,
+                intent.has_target,
+                intent.engaged,
+                p.arm_reachable(self._arm_sides[k]),
+                intent.target_pos_m,
+                intent.target_quat_xyzw,
+            )
+        targets.commit()
+        t_ns = info.t_ns
+        if self._engage_edges.update(self._engaged_now):
+            for k, side in enumerate(self._arm_sides):
+                if self._engage_edges.rose[k]:
+                    self._haptic(side, feedback.ENGAGE, t_ns)
+                elif self._engage_edges.fell[k]:
+                    self._haptic(side, feedback.RELEASE, t_ns)
+        if info.index % CONTACT_EVERY_TICKS == 0 and self._touching.size:
+            self._hand_contacts.touching(p.sim.data, self._touching)
+            if self._contact_edges.update(self._touching):
+                for k, hand in enumerate(self._hand_contacts.sides):
+                    if self._contact_edges.rose[k]:
+                        self._haptic(hand, feedback.CONTACT, t_ns)
+
+    def _haptic(self, side: str, kind: str, t_ns: int) -> None:
+        if self.feedback is not None and self.haptics.allow(side, t_ns):
+            self.feedback.queue_haptic(side, kind)
+
+    def _haptic_all(self, kind: str) -> None:
+        t_ns = time.monotonic_ns()
+        for side in self._arm_sides:
+            self._haptic(side, kind, t_ns)
+
+    def hud_state(self) -> dict[str, Any]:
+        """The HUD's subset of the status (the ``hud`` event; event loop)."""
+        now = time.monotonic_ns()
+        p = self.pipeline
+        engaged = p.engaged()
+        rec = self.recorder
+        started = self._record_started_ns
+        recording = rec.recording
+        ages = [a for st in self.hub.stats.values() if (a := st.age_ms(now)) is not None]
+        age_ms = min(ages) if ages else None
+        stale_ms = self.cfg.control.stale_timeout_ms
+        rs = self._robot_state
+        return {
+            "t_unix_ms": round(time.time() * 1e3, 1),
+            "robot": self.robot.name,
+            "arms": {
+                side: {"engaged": engaged[side], "reachable": p.arm_reachable(side)}
+                for side in self._arm_sides
+            },
+            "recording": {
+                "state": "error"
+                if rec.stats().get("error")
+                else "recording"
+                if recording
+                else "idle",
+                "elapsed_s": round((now - started) / NS, 1)
+                if recording and started is not None
+                else 0.0,
+                "episodes": len(self.episodes),
+            },
+            "input": {
+                "frames": sum(st.frames for st in self.hub.stats.values()),
+                "age_ms": None if age_ms is None else round(age_ms, 1),
+                "stale": age_ms is None or age_ms > stale_ms,
+                "stale_after_ms": stale_ms,
+            },
+            "task": rs.get("task"),
+        }
 
     def _build_robot_state(self) -> dict[str, Any]:
         p = self.pipeline
@@ -633,6 +746,7 @@ class Daemon:
             "cameras": self.cameras.stats(),
             "robot_state": self._robot_state,
             "scene": self.scene.snapshot() if self.scene is not None else None,
+            "feedback": self.feedback.snapshot() if self.feedback is not None else None,
         }
 
     # -- viewer ---------------------------------------------------------------------------------

@@ -90,6 +90,11 @@ class SceneChannel:
         web_server.disconnect_hooks.append(self._subscribers.discard)
 
     @property
+    def subscribers(self) -> int:
+        """How many clients are in the scene room."""
+        return len(self._subscribers)
+
+    @property
     def info(self) -> dict[str, Any]:
         return dict(self._info)
 

@@ -1,0 +1,126 @@
+"""Feedback for the operator in the headset, on the scene channel's subscribers.
+
+:class:`FeedbackChannel` sends to the clients in the scene room (``scene-subscribe``):
+
+- ``scene-targets`` (binary, :mod:`mirrorlimb.wire.scene_targets`): per arm the teleop target
+  and whether the arm reached it, ``TARGETS_RATE_HZ`` times a second when the control loop
+  published a new snapshot; the page draws a ghost wrist at a target not reached;
+- ``hud`` (JSON, ``HUD_RATE_HZ``): the HUD's subset of the status (arms, recording, input
+  health, task), from the ``hud_state`` callable;
+- ``haptic`` (JSON ``{side, kind}``): cues queued by :meth:`queue_haptic` (thread-safe; the
+  control thread queues engage/release/contact, the API record start/stop), sent at the next
+  ``TARGETS_RATE_HZ`` step.
+
+This module never touches MuJoCo or the control loop's state directly.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+from collections import deque
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from mirrorlimb.control.feedback import ArmTargets
+from mirrorlimb.transport.scene import ROOM, SceneChannel
+from mirrorlimb.wire.scene_targets import TargetEncoder
+
+log = logging.getLogger(__name__)
+
+EVENT_TARGETS = "scene-targets"
+EVENT_HUD = "hud"
+EVENT_HAPTIC = "haptic"
+TARGETS_RATE_HZ = 30.0
+HUD_RATE_HZ = 5.0
+MAX_QUEUED_HAPTICS = 32
+
+
+class FeedbackChannel:
+    """``scene-targets``, ``hud`` and ``haptic`` to ``scene``'s subscribers (see the module
+    docstring)."""
+
+    def __init__(
+        self,
+        scene: SceneChannel,
+        targets: ArmTargets,
+        hud_state: Callable[[], dict[str, Any]],
+    ) -> None:
+        self.scene = scene
+        self.targets = targets
+        self._hud_state = hud_state
+        self._encoder = TargetEncoder(targets.sides)
+        n = targets.n
+        self._flags = np.zeros(n, dtype=np.uint8)
+        self._pos = np.zeros((n, 3))
+        self._quat = np.zeros((n, 4))
+        # deque.append / popleft are atomic: the control thread appends, the loop pops
+        self._haptics: deque[tuple[str, str]] = deque(maxlen=MAX_QUEUED_HAPTICS)
+        self._task: asyncio.Task[None] | None = None
+        self.sent = {EVENT_TARGETS: 0, EVENT_HUD: 0, EVENT_HAPTIC: 0}
+
+    async def start(self) -> None:
+        """Start sending (idempotent); call after the server started."""
+        if self._task is None:
+            self._task = asyncio.create_task(self._sender(), name="feedback")
+
+    async def close(self) -> None:
+        """Stop sending (idempotent)."""
+        task, self._task = self._task, None
+        if task is not None:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+
+    def queue_haptic(self, side: str, kind: str) -> None:
+        """Queue a cue (any thread; rate limiting is the caller's)."""
+        self._haptics.append((side, kind))
+
+    def encode_targets(self, last_seq: int) -> tuple[int, bytes | None]:
+        """The newest targets as a message, or None when not newer than ``last_seq``."""
+        seq = self.targets.read_into(self._flags, self._pos, self._quat)
+        if seq == 0 or seq == last_seq:
+            return last_seq, None
+        return seq, self._encoder.encode(seq, self._flags, self._pos, self._quat)
+
+    def hud(self) -> dict[str, Any]:
+        return self._hud_state()
+
+    def snapshot(self) -> dict[str, Any]:
+        return {"sent": dict(self.sent), "queued_haptics": len(self._haptics)}
+
+    async def _emit(self, event: str, data: Any) -> None:
+        await self.scene.web.sio.emit(event, data, room=ROOM)
+        self.sent[event] += 1
+
+    async def _sender(self) -> None:
+        period_s = 1.0 / TARGETS_RATE_HZ
+        hud_every = max(1, round(TARGETS_RATE_HZ / HUD_RATE_HZ))
+        loop = asyncio.get_running_loop()
+        next_t = loop.time()
+        last_seq = 0
+        step = 0
+        while True:
+            next_t += period_s
+            delay = next_t - loop.time()
+            if delay < -period_s:
+                next_t = loop.time()
+            await asyncio.sleep(max(0.0, delay))
+            step += 1
+            if not self.scene.subscribers:
+                self._haptics.clear()
+                continue
+            try:
+                while self._haptics:
+                    side, kind = self._haptics.popleft()
+                    await self._emit(EVENT_HAPTIC, {"side": side, "kind": kind})
+                last_seq, msg = self.encode_targets(last_seq)
+                if msg is not None:
+                    await self._emit(EVENT_TARGETS, msg)
+                if step % hud_every == 0:
+                    await self._emit(EVENT_HUD, self._hud_state())
+            except Exception:
+                log.exception("feedback send failed")
