@@ -3,6 +3,7 @@
 import { io } from '/vendor/socket.io-client/socket.io.esm.min.js';
 import { XrStreamer } from './xr.js';
 import { SceneView } from './scene.js';
+import { Hud } from './hud.js';
 
 const params = new URLSearchParams(location.search);
 const token = params.get('token') || '';
@@ -88,7 +89,17 @@ const view = new SceneView({
 window.__scene = view;
 socket.on('connect', () => socket.emit('scene-subscribe'));
 socket.on('scene-info', (info) => { view.setInfo(info); });
-socket.on('scene-poses', (buf) => view.onPoses(buf));
+socket.on('scene-poses', (buf) => { view.onPoses(buf); hud.onPoses(); });
+// feedback in the headset (hud.js): ghost target, HUD, haptics
+const hud = new Hud({
+  view,
+  sent: () => { const s = window.__streamer; return s ? s.sent['controller-data'] + s.sent['hand-data'] : 0; },
+});
+view.hud = hud;
+window.__hud = hud;
+socket.on('scene-targets', (buf) => view.onTargets(buf));
+socket.on('hud', (msg) => hud.onHud(msg));
+socket.on('haptic', (msg) => hud.onHaptic(msg));
 
 function send(event, frame) {
   // Only fresh frames: nothing is queued while disconnected (volatile, and checked here).

@@ -13,13 +13,13 @@
 //                                > bones (one per body, robot-frame poses) + static meshes
 //                      > content > skinned mesh (identity: its bones carry the whole transform)
 import {
-  AmbientLight, Bone, BufferAttribute, BufferGeometry, Color, DirectionalLight, Group,
-  HemisphereLight, Matrix4, Mesh, MeshLambertMaterial, Quaternion, Scene, Skeleton, SkinnedMesh,
-  Vector3, WebGLRenderer,
+  AmbientLight, Bone, BoxGeometry, BufferAttribute, BufferGeometry, Color, DirectionalLight, Group,
+  HemisphereLight, Matrix4, Mesh, MeshBasicMaterial, MeshLambertMaterial, Quaternion, Scene,
+  Skeleton, SkinnedMesh, SphereGeometry, Vector3, WebGLRenderer,
 } from 'three';
 import { GLTFLoader } from 'three/addons/loaders/GLTFLoader.js';
 import { webxrFromRobotMatrix } from './frames.js';
-import { FLAG_ENGAGED, decodePoses, posesBuffers } from './scene_wire.js';
+import { FLAG_ENGAGED, decodePoses, decodeTargets, posesBuffers } from './scene_wire.js';
 
 const STATIC_NODE = 'world';
 const FLOOR_NODE = 'floor';
@@ -27,6 +27,9 @@ const SIDES = ['left', 'right'];
 // xr-standard button indices of the re-place chord: A + B on the right controller.
 const CHORD = { side: 'right', buttons: [4, 5] };
 const STATS_N = 4096;
+// the ghost wrist at a target the arm cannot reach (robot frame, m; drawn over everything)
+const GHOST_COLOR = 0xff33cc;
+const GHOST_RADIUS_M = 0.05;
 
 const _v = new Vector3();
 const _q = new Quaternion();
@@ -140,6 +143,11 @@ export class SceneView {
     this.anchor = null; // {side, position} of the last overlay placement (WebXR)
     this.placements = 0;
     this._readback = null;
+    this._readbackPoints = null;
+    this.targets = null; // the last decoded `scene-targets`
+    this._pendingTargets = null;
+    this.ghosts = {}; // side -> Group in robotFrame
+    this.hud = null; // a Hud (hud.js): updated every XR frame
     this.scene = new Scene();
     this.placement = new Group();
     this.placement.name = 'placement';
@@ -280,9 +288,63 @@ export class SceneView {
       this.floor.name = 'floor';
       this.robotFrame.add(this.floor);
     }
+    this._makeGhosts();
     this._poses = posesBuffers(this.bodies.length);
     this._placed = false;
     this._updateFloor();
+  }
+
+  _makeGhosts() {
+    const mat = new MeshBasicMaterial({
+      color: GHOST_COLOR, transparent: true, opacity: 0.55, depthTest: false, depthWrite: false,
+    });
+    for (const side of SIDES) {
+      const g = new Group();
+      g.name = `ghost-${side}`;
+      const ball = new Mesh(new SphereGeometry(GHOST_RADIUS_M, 16, 12), mat);
+      // a stub along the end effector's +Z shows the target's orientation
+      const stub = new Mesh(new BoxGeometry(0.012, 0.012, 0.08), mat);
+      stub.position.z = 0.04 + GHOST_RADIUS_M * 0.5;
+      for (const m of [ball, stub]) {
+        m.renderOrder = 999;
+        g.add(m);
+      }
+      g.visible = false;
+      this.robotFrame.add(g);
+      this.ghosts[side] = g;
+    }
+  }
+
+  /** A `scene-targets` message (ArrayBuffer): applied at the next XR frame. */
+  onTargets(buf) {
+    this._pendingTargets = buf;
+  }
+
+  _applyTargets() {
+    const buf = this._pendingTargets;
+    if (!buf) return;
+    this._pendingTargets = null;
+    const t = decodeTargets(buf);
+    if (!t) return;
+    this.targets = t;
+    for (const side of SIDES) {
+      const g = this.ghosts[side];
+      const a = t.arms[side];
+      if (!g) continue;
+      g.visible = !!(a && a.hasTarget && a.engaged && !a.reached);
+      if (a && a.hasTarget) {
+        g.position.fromArray(a.position);
+        g.quaternion.fromArray(a.quat);
+      }
+    }
+  }
+
+  /** World (WebXR reference space) position of the ghost of `side`, or null when hidden. */
+  ghostPosition(side) {
+    const g = this.ghosts[side];
+    if (!g || !g.visible) return null;
+    this.scene.updateMatrixWorld(true);
+    return new Vector3().setFromMatrixPosition(g.matrixWorld).toArray();
   }
 
   _updateFloor() {
@@ -489,7 +551,9 @@ export class SceneView {
       this._applyPending();
       this._chord(frame);
       if (this._placeRequest && this._place(frame, this._placeRequest)) this._placeRequest = null;
+      this._applyTargets();
     }
+    if (this.hud && this.refSpace) this.hud.update(frame, this.refSpace);
     this.renderer.render(this.scene, this.renderer.xr.getCamera());
     if (this._readback) this._doReadback();
     const st = this.stats;
@@ -502,9 +566,12 @@ export class SceneView {
   /**
    * Read back the frame just drawn (tests): resolves to {width, height, drawn} (pixels with
    * alpha > 0: in passthrough the clear colour is transparent) and, per side, whether the pixel
-   * where the drawn end effector projects in the first view is drawn.
+   * where the drawn end effector projects in the first view is drawn; `at`: the RGBA at the
+   * world points `points` ({name: [x, y, z]}); `png`: the frame as a data URL when `image`.
    */
-  readback() {
+  readback(points = null, image = false) {
+    this._readbackPoints = points;
+    this._readbackImage = image;
     return new Promise((resolve) => { this._readback = resolve; });
   }
 
@@ -532,7 +599,40 @@ export class SceneView {
       const inside = x >= 0 && y >= 0 && x < w && y < h && Math.abs(ndc.z) <= 1;
       atEndEffector[side] = { x, y, inside, drawn: inside && px[4 * (y * w + x) + 3] > 0 };
     }
-    resolve({ width: w, height: h, drawn, atEndEffector });
+    // RGBA at extra world points ({name: [x, y, z]}) projected into the first view
+    const at = {};
+    const cam = cams[0];
+    for (const [name, p] of Object.entries(this._readbackPoints || {})) {
+      if (!cam || !p) continue;
+      const ndc = new Vector3().fromArray(p).project(cam);
+      const vp = cam.viewport;
+      const x = Math.round(vp.x + ((ndc.x + 1) / 2) * vp.z);
+      const y = Math.round(vp.y + ((ndc.y + 1) / 2) * vp.w);
+      const inside = x >= 0 && y >= 0 && x < w && y < h && Math.abs(ndc.z) <= 1;
+      const o = 4 * (y * w + x);
+      at[name] = { x, y, inside, rgba: inside ? Array.from(px.subarray(o, o + 4)) : null };
+    }
+    this._readbackPoints = null;
+    let png = null;
+    if (this._readbackImage) { // the frame as a PNG data URL (screenshots; rows flipped)
+      const c = document.createElement('canvas');
+      c.width = w;
+      c.height = h;
+      const ctx = c.getContext('2d');
+      const img = ctx.createImageData(w, h);
+      for (let y = 0; y < h; y++) img.data.set(px.subarray(4 * w * (h - 1 - y), 4 * w * (h - y)), 4 * w * y);
+      ctx.putImageData(img, 0, 0);
+      // passthrough is transparent: show it on a dark grey, as a stand-in for the room
+      const out = document.createElement('canvas');
+      out.width = w;
+      out.height = h;
+      const octx = out.getContext('2d');
+      octx.fillStyle = '#3a3f46';
+      octx.fillRect(0, 0, w, h);
+      octx.drawImage(c, 0, 0);
+      png = out.toDataURL('image/png');
+    }
+    resolve({ width: w, height: h, drawn, atEndEffector, at, png });
   }
 
   /** Render statistics for tests and benchmarks (percentiles over the last frames). */

@@ -50,3 +50,35 @@ export function decodePoses(buf, n, out) {
 export function posesBuffers(n) {
   return { flags: 0, seq: 0, stampMs: 0, simTimeS: 0, positions: new Float64Array(3 * n), quats: new Float64Array(4 * n) };
 }
+
+// `scene-targets` (reference codec: src/mirrorlimb/wire/scene_targets.py): 8-byte header
+//   u8 version, u8 n, u16 0, u32 seq; then per arm 32 bytes: u8 side (0 left, 1 right),
+//   u8 flags (bit 0 has target, bit 1 engaged, bit 2 reached), u16 0,
+//   f32 x, y, z (m, robot frame), f32 qx, qy, qz, qw.
+export const TARGETS_VERSION = 1;
+export const TARGET_FLAGS = { target: 1, engaged: 2, reached: 4 };
+const TARGET_SIDES = ['left', 'right'];
+
+/** Decode a `scene-targets` buffer into {seq, arms: {side: {hasTarget, engaged, reached,
+ *  position: [3], quat: [4]}}}, or null when malformed. */
+export function decodeTargets(buf) {
+  if (!(buf instanceof ArrayBuffer) || buf.byteLength < 8) return null;
+  const dv = new DataView(buf);
+  const n = dv.getUint8(1);
+  if (dv.getUint8(0) !== TARGETS_VERSION || n > 2 || buf.byteLength !== 8 + 32 * n) return null;
+  const out = { seq: dv.getUint32(4, true), arms: {} };
+  for (let k = 0, o = 8; k < n; k++, o += 32) {
+    const side = TARGET_SIDES[dv.getUint8(o)];
+    if (!side) return null;
+    const f = dv.getUint8(o + 1);
+    const v = (i) => dv.getFloat32(o + 4 + 4 * i, true);
+    out.arms[side] = {
+      hasTarget: !!(f & TARGET_FLAGS.target),
+      engaged: !!(f & TARGET_FLAGS.engaged),
+      reached: !!(f & TARGET_FLAGS.reached),
+      position: [v(0), v(1), v(2)],
+      quat: [v(3), v(4), v(5), v(6)],
+    };
+  }
+  return out;
+}

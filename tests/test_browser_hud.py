@@ -1,0 +1,155 @@
+"""Feedback in the headset: chromium + iwer against a real daemon (TLS, Socket.IO, the control
+loop, MuJoCo; the Panda, see test_browser_scene.py): the ghost wrist at a target out of reach,
+read back from the real renderer; the HUD's recording state after ``POST /api/record/start``;
+a haptic pulse requested on engage. Screenshots of the emulated headset's frame go to
+``$MIRRORLIMB_SCREENSHOTS`` when set."""
+
+from __future__ import annotations
+
+import base64
+import os
+import shutil
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from mirrorlimb.transport.web import CLIENT_DIR, HEADLESS_CHROMIUM_ARGS
+from support import require, require_executable
+from test_browser_scene import TOKEN, DaemonThread, wait_until
+
+pytestmark = pytest.mark.browser
+
+RIGHT = "window.__xrDevice.controllers.right"
+
+
+@pytest.fixture(scope="module")
+def hud_daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[DaemonThread]:
+    dt = DaemonThread(tmp_path_factory.mktemp("hud-rec"))
+    yield dt
+    dt.close()
+
+
+@pytest.fixture(scope="module")
+def page(hud_daemon: DaemonThread) -> Iterator[Any]:
+    chromium = require_executable("chromium")
+    require(
+        (CLIENT_DIR / "node_modules" / "three").is_dir(),
+        "the page's npm packages are not installed (run `npm ci` in webxr_client/)",
+    )
+    from playwright.sync_api import sync_playwright
+
+    web = hud_daemon.daemon.web
+    assert web is not None
+    errors: list[str] = []
+    with sync_playwright() as p:
+        browser = p.chromium.launch(
+            executable_path=shutil.which(chromium), args=list(HEADLESS_CHROMIUM_ARGS)
+        )
+        pg = browser.new_page(viewport={"width": 800, "height": 450})
+        pg.on("pageerror", lambda e: errors.append(str(e)))
+        pg.goto(f"https://127.0.0.1:{web.port}/?emulate=1&token={TOKEN}")
+        pg.wait_for_selector("body[data-ready='true'][data-role='controller']", timeout=30000)
+        pg.wait_for_selector("body[data-scene-loaded='true']", timeout=60000)
+        pg.click("#enter-xr")
+        pg.wait_for_selector("body[data-in-xr='true']", timeout=30000)
+        yield pg
+        browser.close()
+    assert errors == []
+
+
+def screenshot(page: Any, name: str, points: dict[str, Any] | None = None) -> dict[str, Any]:
+    shot: dict[str, Any] = page.evaluate(
+        "([p, img]) => window.__scene.readback(p, img)",
+        [points, bool(os.environ.get("MIRRORLIMB_SCREENSHOTS"))],
+    )
+    out = os.environ.get("MIRRORLIMB_SCREENSHOTS")
+    if out and shot["png"]:
+        data = base64.b64decode(shot["png"].split(",", 1)[1])
+        Path(out, f"{name}.png").write_bytes(data)
+    return shot
+
+
+def move(page: Any, start: tuple[float, ...], end: tuple[float, ...], step_m: float = 0.02) -> None:
+    """Walk the right controller from ``start`` to ``end`` in steps of at most ``step_m``, each
+    held until the page has sent two frames with it (the gate takes larger jumps for glitches)."""
+    a, b = np.array(start), np.array(end)
+    n = max(1, int(np.ceil(np.linalg.norm(b - a) / step_m)))
+    sent = "window.__streamer.sent['controller-data']"
+    for k in range(1, n + 1):
+        x, y, z = a + (b - a) * k / n
+        page.evaluate(f"{RIGHT}.position.set({x}, {y}, {z})")
+        before = page.evaluate(sent)
+        wait_until(lambda before=before: page.evaluate(sent) >= before + 2)
+
+
+LOOK_AT = """async (p) => {
+  const T = await import('three');
+  const d = window.__xrDevice;
+  const eye = new T.Vector3(d.position.x, d.position.y, d.position.z);
+  const m = new T.Matrix4().lookAt(eye, new T.Vector3(...p), new T.Vector3(0, 1, 0));
+  const q = new T.Quaternion().setFromRotationMatrix(m);
+  Object.assign(d.quaternion, { x: q.x, y: q.y, z: q.z, w: q.w });
+}"""
+
+
+def look_at(page: Any, point: list[float]) -> None:
+    """Turn the emulated headset to face ``point`` and let it draw two frames."""
+    frames = page.evaluate("window.__scene.stats.frames")
+    page.evaluate(LOOK_AT, point)
+    wait_until(lambda: page.evaluate("window.__scene.stats.frames") >= frames + 2)
+
+
+def test_ghost_hud_and_haptics(page: Any, hud_daemon: DaemonThread) -> None:
+    d = hud_daemon.daemon
+    # the HUD is drawn from the daemon's hud events
+    page.wait_for_selector("body[data-hud-text*='right: released']", timeout=30000)
+    assert page.evaluate("window.__scene.scene.getObjectByName('hud').visible")
+    assert page.evaluate("window.__haptics.requested") == 0
+    # engage: the daemon sends a haptic cue, the page asks the right controller to pulse
+    page.evaluate(f"{RIGHT}.position.set(0.15, 1.25, -0.35)")
+    time.sleep(0.3)
+    page.evaluate(f"{RIGHT}.updateButtonValue('squeeze', 1)")
+    try:
+        wait_until(lambda: hud_daemon.status()["engaged"].get("right"))
+        wait_until(lambda: page.evaluate("window.__haptics.requested") >= 1)
+        assert page.evaluate("window.__haptics.last") == {"side": "right", "kind": "engage"}
+        page.wait_for_selector("body[data-hud-text*='right: ENGAGED']", timeout=30000)
+        # reachable: no ghost
+        assert page.evaluate("window.__scene.ghostPosition('right')") is None
+        # the controller 1.5 m up and to the side: the target is out of reach, the ghost shows
+        page.evaluate(f"{RIGHT}.position.set(0.6, 1.65, -0.35)")
+        move(page, (0.15, 1.25, -0.35), (0.6, 1.65, -0.35))
+        ghost = wait_until(lambda: page.evaluate("window.__scene.ghostPosition('right')"), 60)
+        assert page.evaluate("window.__scene.scene.getObjectByName('ghost-right').visible")
+        page.wait_for_selector("body[data-hud-text*='OUT OF REACH']", timeout=30000)
+        # look at it (the HUD follows the head), then read the frame back
+        look_at(page, ghost)
+        ghost = page.evaluate("window.__scene.ghostPosition('right')")
+        shot = screenshot(page, "hud-ghost", {"ghost": ghost})
+        rgba = shot["at"]["ghost"]["rgba"]
+        assert shot["at"]["ghost"]["inside"]
+        # the ghost's magenta over whatever is behind it
+        assert rgba[3] > 0 and rgba[0] > rgba[1] + 40 and rgba[2] > rgba[1] + 20
+        assert not d.pipeline.arm_reachable("right")
+        # back within reach: the ghost goes
+        page.evaluate(LOOK_AT, [0.0, 1.6, -1.0])
+        move(page, (0.6, 1.65, -0.35), (0.15, 1.25, -0.35))
+        wait_until(lambda: page.evaluate("window.__scene.ghostPosition('right')") is None, 60)
+        # recording: the HUD says so
+        assert page.evaluate("document.body.dataset.hudRecording") == "idle"
+        page.evaluate(
+            f"fetch('/api/record/start', {{method: 'POST', "
+            f"headers: {{Authorization: 'Bearer {TOKEN}'}}}})"
+        )
+        page.wait_for_selector("body[data-hud-recording='recording']", timeout=30000)
+        page.wait_for_selector("body[data-hud-text*='REC 0:0']", timeout=30000)
+        screenshot(page, "hud-recording")
+    finally:
+        page.evaluate(f"{RIGHT}.updateButtonValue('squeeze', 0)")
+        if d.recorder.recording:
+            hud_daemon.call(d._api_record("stop"))
+    wait_until(lambda: not hud_daemon.status()["engaged"].get("right"))
