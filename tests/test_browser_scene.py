@@ -121,7 +121,10 @@ def drawn_ee(page: Any, side: str = "right") -> np.ndarray:
 def test_the_robot_is_drawn(page: Any, daemon: DaemonThread) -> None:
     scene = daemon.daemon.scene
     assert scene is not None
+    # the scene alone: without the HUD (test_browser_hud.py), which floats over it
+    page.evaluate("window.__hud.enabled = false")
     wait_until(lambda: page.evaluate("window.__scene.summary().applied") > 5)
+    wait_until(lambda: not page.evaluate("window.__hud.group.visible"))
     summary = page.evaluate("window.__scene.summary()")
     # what the renderer drew last frame: every triangle of the GLB in each of the two eyes,
     # in a handful of draw calls (the floor is hidden in passthrough)

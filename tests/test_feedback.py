@@ -328,3 +328,59 @@ def test_feedback_after_tick_allocates_nothing(panda: Robot, tmp_path: Path) -> 
     finally:
         d.recorder.close()
         p.sim.close()
+
+
+async def test_the_head_camera_panel_streams_jpeg_to_who_asks(panda: Robot, tmp_path: Path) -> None:
+    from mirrorlimb.sim.cameras import default_renderer
+
+    sim = Sim(panda)
+    try:
+        default_renderer(sim.model, 24, 32).close()
+    except Exception:
+        pytest.skip("offscreen rendering (MUJOCO_GL=egl) unavailable")
+    finally:
+        sim.close()
+    cfg = config.load(
+        overrides=loopback_overrides(
+            tmp_path / "rec",
+            **{
+                "server.token": TOKEN,
+                "record.camera_rate_hz": 15.0,
+                "record.cameras": ["overview"],
+            },
+        )
+    )
+    d = Daemon(cfg, robot=panda, out=io.StringIO())
+    await d.start()
+    got: dict[str, list[Any]] = {"info": [], "frames": [], "other": []}
+    try:
+        assert d.cert is not None and d.web is not None
+        assert d.panel_camera == "overview"  # no head camera on the Panda: the first one
+        base = f"https://127.0.0.1:{d.web.port}"
+        ctx = ssl.create_default_context(cafile=str(d.cert.path))
+        async with aiohttp.ClientSession(connector=aiohttp.TCPConnector(ssl=ctx)) as http:
+            viewer = socketio.AsyncClient(http_session=http, reconnection=False)
+            other = socketio.AsyncClient(http_session=http, reconnection=False)
+            viewer.on("camera-info", lambda m: got["info"].append(m))
+            viewer.on("camera-frame", lambda m: got["frames"].append(m))
+            other.on("camera-frame", lambda m: got["other"].append(m))
+            for c in (viewer, other):
+                await c.connect(base, auth={"token": TOKEN}, transports=["websocket"])
+                await c.emit("scene-subscribe")
+            # nobody asked: the rig renders nothing (not recording either)
+            await _until(lambda: d.feedback is not None and d.feedback.sent["hud"] >= 2)
+            assert d.cameras.stats()["handed_over"] == 0
+            await viewer.emit("camera-subscribe", {"on": True})
+            await _until(lambda: len(got["frames"]) >= 3)
+            assert got["info"][0] == {
+                "camera": "overview", "width": 320, "height": 240, "rate_hz": 15.0, "on": True
+            }  # fmt: skip
+            jpeg = got["frames"][-1]
+            assert jpeg[:2] == b"\xff\xd8" and jpeg[-2:] == b"\xff\xd9"
+            assert got["other"] == []
+            await viewer.emit("camera-subscribe", {"on": False})
+            await _until(lambda: d.feedback is not None and d.feedback.camera_viewers == 0)
+            await viewer.disconnect()
+            await other.disconnect()
+    finally:
+        await d.shutdown()

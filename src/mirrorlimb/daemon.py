@@ -264,7 +264,12 @@ class Daemon:
         )
         self.hub.raw_sink = self.recorder.raw_sink
         self.pipeline.recorder = self.recorder
-        self.cameras = CameraRig(self.pipeline.sim.model, cfg.record, self.recorder.write_image)
+        self.cameras = CameraRig(self.pipeline.sim.model, cfg.record, self._camera_sink)
+        # the camera shown on the headset's panel: the head camera, else the first one
+        cams = self.cameras.cameras
+        self.panel_camera: str | None = (
+            ("head" if "head" in cams else cams[0]) if cams and self.cameras.enabled else None
+        )
         self.control = ControlLoop(
             self.pipeline,
             after_tick=self._after_tick,
@@ -397,7 +402,18 @@ class Daemon:
                 },
             },
         )
-        self.feedback = FeedbackChannel(self.scene, self.arm_targets, self.hud_state)
+        rig = self.cameras
+        self.feedback = FeedbackChannel(
+            self.scene,
+            self.arm_targets,
+            self.hud_state,
+            camera_info={
+                "camera": self.panel_camera,
+                "width": rig.width_px,
+                "height": rig.height_px,
+                "rate_hz": rig.rate_hz,
+            },
+        )
 
     def _isolate_control_cpu(self) -> None:
         """With two or more CPUs, keep one for the control thread: this (event loop) thread,
@@ -607,7 +623,9 @@ class Daemon:
                     flags |= bit
             poses.publish(info.t_ns, float(self.pipeline.sim.data.time), flags)
         self._feedback_after_tick(info)
-        if self.recorder.recording:  # images only while an episode is open
+        fb = self.feedback
+        # images while an episode is open or a headset shows the camera panel
+        if self.recorder.recording or (fb is not None and fb.camera_viewers):
             self.cameras.offer(info.t_ns, self.pipeline.sim.data)
         # refresh the published robot state at 10 Hz, on the control thread (no data race)
         if info.index % max(1, round(self.pipeline.rate_hz / 10)) == 0:
@@ -645,6 +663,14 @@ class Daemon:
                 for k, hand in enumerate(self._hand_contacts.sides):
                     if self._contact_edges.rose[k]:
                         self._haptic(hand, feedback.CONTACT, t_ns)
+
+    def _camera_sink(self, camera: str, log_time_ns: int, jpeg: bytes, frame_id: str) -> bool:
+        """Camera thread: the panel camera's image to the headsets that asked, every image to
+        the recorder (which refuses them between episodes)."""
+        fb = self.feedback
+        if fb is not None and camera == self.panel_camera and fb.camera_viewers:
+            fb.offer_camera(jpeg)
+        return self.recorder.write_image(camera, log_time_ns, jpeg, frame_id)
 
     def _haptic(self, side: str, kind: str, t_ns: int) -> None:
         if self.feedback is not None and self.haptics.allow(side, t_ns):

@@ -35,13 +35,17 @@ export const haptics = { requested: 0, played: 0, limited: 0, last: null, bySide
 window.__haptics = haptics;
 
 export class Hud {
-  /** @param {{view: object, sent?: () => number}} opts view: the SceneView (session, scene) */
+  /**
+   * @param {{view: object, sent?: () => number, enabled?: boolean}} opts view: the SceneView
+   *   (session, scene); sent: frames the page sent; enabled: draw the HUD (default true)
+   */
   constructor(opts) {
     this.view = opts.view;
     this.sent = opts.sent || (() => 0);
     this.state = null; // the last `hud` message
     this.lastHudMs = 0;
     this.lastPosesMs = 0;
+    this.enabled = opts.enabled !== false; // false: not drawn (?hud=0)
     this.lines = [];
     this.redraws = 0;
     this._key = '';
@@ -89,7 +93,7 @@ export class Hud {
     _p.x += t.position.x; _p.y += t.position.y; _p.z += t.position.z;
     this.group.position.copy(_p);
     this.group.quaternion.copy(_q);
-    this.group.visible = true;
+    this.group.visible = this.enabled;
     const lines = this._lines(performance.now());
     const key = lines.map((l) => l[0]).join('\n');
     if (key !== this._key) {

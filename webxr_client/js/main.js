@@ -93,6 +93,7 @@ socket.on('scene-poses', (buf) => { view.onPoses(buf); hud.onPoses(); });
 // feedback in the headset (hud.js): ghost target, HUD, haptics
 const hud = new Hud({
   view,
+  enabled: params.get('hud') !== '0',
   sent: () => { const s = window.__streamer; return s ? s.sent['controller-data'] + s.sent['hand-data'] : 0; },
 });
 view.hud = hud;

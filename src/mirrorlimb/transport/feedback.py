@@ -11,6 +11,12 @@
   control thread queues engage/release/contact, the API record start/stop), sent at the next
   ``TARGETS_RATE_HZ`` step.
 
+- ``camera-frame`` (binary JPEG): the newest image of the panel camera (the robot's head
+  camera, rendered by the :class:`~mirrorlimb.sim.cameras.CameraRig`), to the clients that
+  asked with ``camera-subscribe`` ``{"on": true}`` (answered ``camera-info`` ``{camera,
+  width, height, rate_hz}``, or ``{camera: null}`` when the robot has no camera or cameras
+  are off); ``{"on": false}`` stops it. Images come from :meth:`offer_camera` (any thread).
+
 This module never touches MuJoCo or the control loop's state directly.
 """
 
@@ -34,6 +40,10 @@ log = logging.getLogger(__name__)
 EVENT_TARGETS = "scene-targets"
 EVENT_HUD = "hud"
 EVENT_HAPTIC = "haptic"
+EVENT_CAMERA_SUBSCRIBE = "camera-subscribe"
+EVENT_CAMERA_INFO = "camera-info"
+EVENT_CAMERA_FRAME = "camera-frame"
+CAMERA_ROOM = "camera"
 TARGETS_RATE_HZ = 30.0
 HUD_RATE_HZ = 5.0
 MAX_QUEUED_HAPTICS = 32
@@ -48,6 +58,8 @@ class FeedbackChannel:
         scene: SceneChannel,
         targets: ArmTargets,
         hud_state: Callable[[], dict[str, Any]],
+        *,
+        camera_info: dict[str, Any] | None = None,
     ) -> None:
         self.scene = scene
         self.targets = targets
@@ -60,7 +72,37 @@ class FeedbackChannel:
         # deque.append / popleft are atomic: the control thread appends, the loop pops
         self._haptics: deque[tuple[str, str]] = deque(maxlen=MAX_QUEUED_HAPTICS)
         self._task: asyncio.Task[None] | None = None
-        self.sent = {EVENT_TARGETS: 0, EVENT_HUD: 0, EVENT_HAPTIC: 0}
+        self.sent = {EVENT_TARGETS: 0, EVENT_HUD: 0, EVENT_HAPTIC: 0, EVENT_CAMERA_FRAME: 0}
+        self.camera_info: dict[str, Any] = camera_info or {"camera": None}
+        self._camera_sids: set[str] = set()
+        self._camera_jpeg: bytes | None = None  # newest image (replaced whole: atomic)
+        self._camera_seq = 0
+        web = scene.web
+        web.sio.on(EVENT_CAMERA_SUBSCRIBE, self._camera_subscribe)
+        web.disconnect_hooks.append(self._camera_sids.discard)
+
+    @property
+    def camera_viewers(self) -> int:
+        """How many clients want camera frames (read by the control thread: render or not)."""
+        return len(self._camera_sids)
+
+    def offer_camera(self, jpeg: bytes) -> None:
+        """The panel camera's newest image (any thread); sent at the next step."""
+        self._camera_jpeg = jpeg
+        self._camera_seq += 1
+
+    async def _camera_subscribe(self, sid: str, data: Any = None) -> None:
+        web = self.scene.web
+        if sid not in web.client_sids:
+            return
+        on = not (isinstance(data, dict) and data.get("on") is False)
+        if on and self.camera_info.get("camera") is not None:
+            self._camera_sids.add(sid)
+            await web.sio.enter_room(sid, CAMERA_ROOM)
+        else:
+            self._camera_sids.discard(sid)
+            await web.sio.leave_room(sid, CAMERA_ROOM)
+        await web.sio.emit(EVENT_CAMERA_INFO, {**self.camera_info, "on": on}, to=sid)
 
     async def start(self) -> None:
         """Start sending (idempotent); call after the server started."""
@@ -90,10 +132,14 @@ class FeedbackChannel:
         return self._hud_state()
 
     def snapshot(self) -> dict[str, Any]:
-        return {"sent": dict(self.sent), "queued_haptics": len(self._haptics)}
+        return {
+            "sent": dict(self.sent),
+            "queued_haptics": len(self._haptics),
+            "camera_viewers": len(self._camera_sids),
+        }
 
-    async def _emit(self, event: str, data: Any) -> None:
-        await self.scene.web.sio.emit(event, data, room=ROOM)
+    async def _emit(self, event: str, data: Any, room: str = ROOM) -> None:
+        await self.scene.web.sio.emit(event, data, room=room)
         self.sent[event] += 1
 
     async def _sender(self) -> None:
@@ -102,6 +148,7 @@ class FeedbackChannel:
         loop = asyncio.get_running_loop()
         next_t = loop.time()
         last_seq = 0
+        last_camera = 0
         step = 0
         while True:
             next_t += period_s
@@ -110,6 +157,13 @@ class FeedbackChannel:
                 next_t = loop.time()
             await asyncio.sleep(max(0.0, delay))
             step += 1
+            try:
+                cam_seq, jpeg = self._camera_seq, self._camera_jpeg
+                if self._camera_sids and cam_seq != last_camera and jpeg is not None:
+                    last_camera = cam_seq
+                    await self._emit(EVENT_CAMERA_FRAME, jpeg, CAMERA_ROOM)
+            except Exception:
+                log.exception("camera-frame send failed")
             if not self.scene.subscribers:
                 self._haptics.clear()
                 continue
