@@ -199,3 +199,108 @@ export function pulse(session, side, kind, last) {
   }
   return false;
 }
+
+const CAM_W = 320;
+const CAM_H = 240;
+const CAM_PLANE_W_M = 0.3;
+// the camera panel floats ahead, up and to the right of the HUD
+const CAM_OFFSET = new Vector3(0.2, 0.04, -0.75);
+
+/**
+ * The robot's camera (the daemon's panel camera: the head camera when it has one) on a
+ * head-locked panel. `on` asks the daemon for frames (`camera-subscribe` {on}); frames are
+ * JPEG (`camera-frame`), decoded off the main thread by createImageBitmap, the newest only.
+ */
+export class CameraPanel {
+  /** @param {{view: object, emit: (event: string, data: object) => void, on?: boolean}} opts */
+  constructor(opts) {
+    this.view = opts.view;
+    this.emit = opts.emit;
+    this.on = !!opts.on;
+    this.info = null;
+    this.frames = 0;
+    this.decoding = false;
+    this.button = null;
+    this.canvas = document.createElement('canvas');
+    this.canvas.width = CAM_W;
+    this.canvas.height = CAM_H;
+    this.ctx = this.canvas.getContext('2d');
+    this.ctx.fillStyle = '#222';
+    this.ctx.fillRect(0, 0, CAM_W, CAM_H);
+    this.texture = new CanvasTexture(this.canvas);
+    const mat = new MeshBasicMaterial({ map: this.texture, depthTest: false });
+    this.mesh = new Mesh(new PlaneGeometry(CAM_PLANE_W_M, (CAM_PLANE_W_M * CAM_H) / CAM_W), mat);
+    this.mesh.name = 'camera-panel';
+    this.mesh.renderOrder = 1000;
+    this.group = new Group();
+    this.group.name = 'camera-panel-anchor';
+    this.group.add(this.mesh);
+    this.group.visible = false;
+    this.view.scene.add(this.group);
+  }
+
+  /** A toggle button after `after` (the 2D page). */
+  mountButton(after) {
+    if (!after || this.button) return;
+    const b = document.createElement('button');
+    b.id = 'camera-panel';
+    b.addEventListener('click', () => this.setOn(!this.on));
+    after.after(b);
+    this.button = b;
+    this._label();
+  }
+
+  _label() {
+    if (this.button) this.button.textContent = `Camera panel: ${this.on ? 'on' : 'off'}`;
+    document.body.dataset.cameraPanel = this.on ? 'on' : 'off';
+  }
+
+  setOn(on) {
+    this.on = !!on;
+    this.emit('camera-subscribe', { on: this.on });
+    if (!this.on) this.group.visible = false;
+    this._label();
+  }
+
+  /** After a (re)connect: ask again when on. */
+  resubscribe() {
+    if (this.on) this.emit('camera-subscribe', { on: true });
+    this._label();
+  }
+
+  onInfo(info) {
+    this.info = info;
+    document.body.dataset.cameraName = (info && info.camera) || '';
+  }
+
+  onFrame(buf) {
+    if (!this.on || this.decoding || !(buf instanceof ArrayBuffer)) return;
+    this.decoding = true;
+    createImageBitmap(new Blob([buf], { type: 'image/jpeg' }))
+      .then((bmp) => {
+        this.ctx.drawImage(bmp, 0, 0, CAM_W, CAM_H);
+        bmp.close();
+        this.texture.needsUpdate = true;
+        this.frames += 1;
+        document.body.dataset.cameraFrames = String(this.frames);
+      })
+      .catch(() => {})
+      .finally(() => { this.decoding = false; });
+  }
+
+  update(frame, refSpace) {
+    if (!this.on || !this.frames) {
+      this.group.visible = false;
+      return;
+    }
+    const viewer = frame.getViewerPose(refSpace);
+    if (!viewer) return;
+    const t = viewer.transform;
+    _q.set(t.orientation.x, t.orientation.y, t.orientation.z, t.orientation.w);
+    _p.copy(CAM_OFFSET).applyQuaternion(_q);
+    _p.x += t.position.x; _p.y += t.position.y; _p.z += t.position.z;
+    this.group.position.copy(_p);
+    this.group.quaternion.copy(_q);
+    this.group.visible = true;
+  }
+}

@@ -3,7 +3,7 @@
 import { io } from '/vendor/socket.io-client/socket.io.esm.min.js';
 import { XrStreamer } from './xr.js';
 import { SceneView } from './scene.js';
-import { Hud } from './hud.js';
+import { CameraPanel, Hud } from './hud.js';
 
 const params = new URLSearchParams(location.search);
 const token = params.get('token') || '';
@@ -96,8 +96,14 @@ const hud = new Hud({
   enabled: params.get('hud') !== '0',
   sent: () => { const s = window.__streamer; return s ? s.sent['controller-data'] + s.sent['hand-data'] : 0; },
 });
-view.hud = hud;
 window.__hud = hud;
+// the robot's head camera on a floating panel (?camera=1 or the button)
+const cameraPanel = new CameraPanel({ view, emit: (e, d) => socket.emit(e, d), on: params.get('camera') === '1' });
+view.overlays.push(hud, cameraPanel);
+window.__cameraPanel = cameraPanel;
+socket.on('connect', () => cameraPanel.resubscribe());
+socket.on('camera-info', (info) => cameraPanel.onInfo(info));
+socket.on('camera-frame', (buf) => cameraPanel.onFrame(buf));
 socket.on('scene-targets', (buf) => view.onTargets(buf));
 socket.on('hud', (msg) => hud.onHud(msg));
 socket.on('haptic', (msg) => hud.onHaptic(msg));
@@ -181,6 +187,7 @@ async function main() {
     render();
   });
   $('replace').addEventListener('click', () => view.requestPlacement());
+  cameraPanel.mountButton($('replace'));
   for (const arm of ['left', 'right']) {
     $(`engage-${arm}`).addEventListener('click', async () => {
       try {

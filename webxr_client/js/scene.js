@@ -147,7 +147,7 @@ export class SceneView {
     this.targets = null; // the last decoded `scene-targets`
     this._pendingTargets = null;
     this.ghosts = {}; // side -> Group in robotFrame
-    this.hud = null; // a Hud (hud.js): updated every XR frame
+    this.overlays = []; // head-locked panels (hud.js: Hud, CameraPanel), updated every XR frame
     this.scene = new Scene();
     this.placement = new Group();
     this.placement.name = 'placement';
@@ -553,7 +553,7 @@ export class SceneView {
       if (this._placeRequest && this._place(frame, this._placeRequest)) this._placeRequest = null;
       this._applyTargets();
     }
-    if (this.hud && this.refSpace) this.hud.update(frame, this.refSpace);
+    if (this.refSpace) for (const o of this.overlays) o.update(frame, this.refSpace);
     this.renderer.render(this.scene, this.renderer.xr.getCamera());
     if (this._readback) this._doReadback();
     const st = this.stats;

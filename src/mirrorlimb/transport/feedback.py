@@ -15,7 +15,8 @@
   camera, rendered by the :class:`~mirrorlimb.sim.cameras.CameraRig`), to the clients that
   asked with ``camera-subscribe`` ``{"on": true}`` (answered ``camera-info`` ``{camera,
   width, height, rate_hz}``, or ``{camera: null}`` when the robot has no camera or cameras
-  are off); ``{"on": false}`` stops it. Images come from :meth:`offer_camera` (any thread).
+  are off); ``{"on": false}`` stops it. Images come from :meth:`offer_camera` (any thread),
+  at most ``CAMERA_MAX_HZ`` a second.
 
 This module never touches MuJoCo or the control loop's state directly.
 """
@@ -44,6 +45,8 @@ EVENT_CAMERA_SUBSCRIBE = "camera-subscribe"
 EVENT_CAMERA_INFO = "camera-info"
 EVENT_CAMERA_FRAME = "camera-frame"
 CAMERA_ROOM = "camera"
+#: camera frames to the headset at most this often (the rig may render faster for episodes)
+CAMERA_MAX_HZ = 15.0
 TARGETS_RATE_HZ = 30.0
 HUD_RATE_HZ = 5.0
 MAX_QUEUED_HAPTICS = 32
@@ -149,6 +152,7 @@ class FeedbackChannel:
         next_t = loop.time()
         last_seq = 0
         last_camera = 0
+        camera_next_t = 0.0
         step = 0
         while True:
             next_t += period_s
@@ -159,8 +163,10 @@ class FeedbackChannel:
             step += 1
             try:
                 cam_seq, jpeg = self._camera_seq, self._camera_jpeg
-                if self._camera_sids and cam_seq != last_camera and jpeg is not None:
+                fresh = cam_seq != last_camera and jpeg is not None
+                if self._camera_sids and fresh and loop.time() >= camera_next_t:
                     last_camera = cam_seq
+                    camera_next_t = loop.time() + 1.0 / CAMERA_MAX_HZ
                     await self._emit(EVENT_CAMERA_FRAME, jpeg, CAMERA_ROOM)
             except Exception:
                 log.exception("camera-frame send failed")
