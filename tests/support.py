@@ -71,3 +71,38 @@ class FakeFullDisk:
 
     def close(self) -> None:
         self._f.close()
+
+
+def task_done_in_recording(path: str | os.PathLike[str], task: Any) -> dict[str, Any]:
+    """Judge a recorded episode's task from its ``/tf`` object frames alone (not from the
+    pipeline's monitor, nor from what the operator meant): was the object lifted ``lift_m``
+    above where it stood, and does it end at rest on the target (its centre within
+    ``place_radius_m`` in x/y and 0..``place_height_m`` above the target's centre)?"""
+    from mirrorlimb.episodes.reader import read_episode
+
+    obj_frame, tgt_frame = "object/" + task.object, "object/" + task.target
+    track: list[tuple[float, list[float], list[float]]] = []
+    for _, t_ns, msg in read_episode(path, {"/tf"}):
+        rows = {tr["child_frame_id"]: tr["translation"] for tr in msg["transforms"]}
+        if obj_frame in rows and tgt_frame in rows:
+            o, g = rows[obj_frame], rows[tgt_frame]
+            track.append((t_ns / 1e9, [o["x"], o["y"], o["z"]], [g["x"], g["y"], g["z"]]))
+    if len(track) < 10:
+        return {"frames": len(track), "lifted": False, "placed": False}
+    z0 = track[0][1][2]
+    lifted = max(p[2] for _, p, _ in track) - z0 >= task.lift_m
+    t_end, o_end, g_end = track[-1]
+    dxy = ((o_end[0] - g_end[0]) ** 2 + (o_end[1] - g_end[1]) ** 2) ** 0.5
+    dz = o_end[2] - g_end[2]
+    # at rest: moved less than 5 mm over the last half second
+    recent = [p for t, p, _ in track if t >= t_end - 0.5]
+    drift = max(sum((a - b) ** 2 for a, b in zip(p, o_end, strict=True)) ** 0.5 for p in recent)
+    placed = dxy <= task.place_radius_m and 0.0 <= dz <= task.place_height_m and drift < 0.005
+    return {
+        "frames": len(track),
+        "lifted": lifted,
+        "placed": placed,
+        "dxy_m": dxy,
+        "dz_m": dz,
+        "drift_m": drift,
+    }

@@ -296,11 +296,19 @@ class Pipeline:
             "ingest_count": self.hub.ingest_count,
         }
 
-    def restore(self, state: dict[str, Any]) -> None:
-        """Start from a state :meth:`initial_state` gave (replay of a mid-session episode)."""
+    def restore(self, state: dict[str, Any], scene: dict[str, Any] | None = None) -> None:
+        """Start from a state :meth:`initial_state` gave (replay of a mid-session episode);
+        ``scene`` (:meth:`scene_state`) names its layout, and the task starts over from it."""
         self.q_cmd[:] = state["q_cmd"]
         self.q_des[:] = state["q_des"]
         self.sim.restore(state)
+        if scene is not None:
+            self.scene_seed = scene.get("seed")
+        poses = self.sim.object_poses(self._obj_poses)
+        names = self.sim.object_names
+        self.layout = {n: (poses[i, :3].copy(), poses[i, 3:].copy()) for i, n in enumerate(names)}
+        if self.task is not None:
+            self.task.start(int(self.sim.data.time * 1e9), poses, self.scene_seed)
 
     # -- the tick ----------------------------------------------------------------------------
 

@@ -164,7 +164,8 @@ def replay(
     base = 0
     if "initial_state" in meta:
         state = json.loads(meta["initial_state"])
-        pipeline.restore(state)
+        scene = json.loads(meta["scene"]) if "scene" in meta else None
+        pipeline.restore(state, scene)
         base = int(state.get("ingest_count", 0))
     udp = HandStream(cfg.udp, hub)
     names = robot.joint_names

@@ -25,6 +25,7 @@ from mirrorlimb.inputs.hub import InputHub
 from mirrorlimb.inputs.udp import HandStream
 from mirrorlimb.inputs.webxr import ingest_payload
 from mirrorlimb.robots import Robot
+from mirrorlimb.robots.task import TaskDef
 from mirrorlimb.synthetic.hand import SyntheticHandSender
 from mirrorlimb.synthetic.operator import controller_frame
 from mirrorlimb.synthetic.task import PickPlacePlan, controller_script, hand_script
@@ -68,10 +69,12 @@ def run_task(
     pipeline: Pipeline | None = None,
     recorder: Any = None,
     on_tick: Callable[[Pipeline, str], None] | None = None,
+    task: TaskDef | None = None,
 ) -> TaskRun:
     """Lay the scene out from ``seed``, let it settle, do the task with the synthetic operator
-    (``mode`` "controller" or "hand") and report the outcome."""
-    task = robot.definition.task
+    (``mode`` "controller" or "hand") and report the outcome. ``task`` replaces the robot's
+    task for the operator's plan (the pipeline still judges the robot's own)."""
+    task = task if task is not None else robot.definition.task
     if task is None:
         raise ValueError(f"robot {robot.name} has no [task]")
     if mode not in ("controller", "hand"):
@@ -106,8 +109,9 @@ def run_task(
         seq = 0
         while t_ns - t0 <= duration * NS:
             while next_frame_ns <= t_ns:
-                frame = controller_frame(seq, script((next_frame_ns - t0) / NS))
-                ingest_payload(hub, SOURCE_HANDLE, json.dumps(frame), next_frame_ns)
+                frame = json.dumps(controller_frame(seq, script((next_frame_ns - t0) / NS)))
+                hub.raw(SOURCE_HANDLE, next_frame_ns, frame)  # as the web transport does
+                ingest_payload(hub, SOURCE_HANDLE, frame, next_frame_ns)
                 seq += 1
                 next_frame_ns += int(NS / _CONTROLLER_HZ)
             info = p.tick(t_ns)
