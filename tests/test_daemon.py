@@ -284,3 +284,37 @@ async def test_failed_start_gives_the_cpus_back(g1: Robot, tmp_path: Path) -> No
         await d.shutdown()
     finally:
         busy.close()
+
+
+async def test_reset_api_status_objects_and_task(daemon: Daemon) -> None:
+    """POST /api/reset lays the scene out anew (token needed, refused while engaged); status
+    shows every object, each arm's reachability and the task's progress."""
+    from mirrorlimb.synthetic.operator import DaemonApi
+
+    assert daemon.web is not None and daemon.cert is not None
+    api = DaemonApi("127.0.0.1", daemon.web.port, daemon.token, cafile=daemon.cert.path)
+    await asyncio.sleep(0.3)  # the status snapshot refreshes at 10 Hz
+    rs = (await api.status())["robot_state"]
+    assert set(rs["objects"]) == {"can", "box", "plate"}
+    assert len(rs["objects"]["can"]["position"]) == 3
+    assert len(rs["objects"]["can"]["orientation"]) == 4
+    assert rs["arms"]["right"] == {"engaged": False, "reachable": True}
+    assert rs["task"]["task"] == "put the can on the plate" and rs["task"]["state"] == "waiting"
+    assert rs["motion_scale"] == daemon.robot.definition.motion_scale
+    before = rs["objects"]["can"]["position"]
+    answer = await api.reset(seed=11)
+    assert answer["ok"] and answer["seed"] == 11
+    await asyncio.sleep(0.3)
+    rs = (await api.status())["robot_state"]
+    assert rs["task"]["seed"] == 11 and rs["objects"]["can"]["position"] != before
+    bad = DaemonApi("127.0.0.1", daemon.web.port, "wrong-token", cafile=daemon.cert.path)
+    with pytest.raises(RuntimeError, match="401"):
+        await bad.reset()
+    await api.engage("right", True)
+    op = await _operator(daemon)  # engagement needs input to anchor on
+    try:
+        await op.run(_path({"right": np.zeros(3)}, 0.3, squeeze_until_s=10.0), duration_s=0.6)
+        with pytest.raises(RuntimeError, match="409.*engaged"):
+            await api.reset()
+    finally:
+        await op.close()

@@ -1,4 +1,5 @@
-"""`mirrorlimb demo`: real daemon, synthetic operator over the real protocols, one episode."""
+"""`mirrorlimb demo`: real daemon, synthetic operator over the real protocols; the robot does
+its task, judged from the recorded object poses."""
 
 from __future__ import annotations
 
@@ -10,19 +11,30 @@ from pathlib import Path
 import pytest
 
 from mirrorlimb.episodes.reader import EpisodeReader, image_bytes, read_episode
+from mirrorlimb.robots import load_robot
+from support import task_done_in_recording
+
+
+def _demo(tmp_path: Path, *args: str) -> subprocess.CompletedProcess[str]:
+    cmd = [sys.executable, "-m", "mirrorlimb.cli", "demo", *args, "--record-dir", str(tmp_path)]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=400)
+    assert out.returncode == 0, out.stdout + out.stderr
+    return out
 
 
 @pytest.mark.slow
-def test_demo_records_an_episode_with_cameras_and_exits_0(tmp_path: Path) -> None:
-    cmd = [sys.executable, "-m", "mirrorlimb.cli", "demo", "--no-hands"]
-    out = subprocess.run(
-        [*cmd, "--record-dir", str(tmp_path)], capture_output=True, text=True, timeout=300
-    )
-    assert out.returncode == 0, out.stdout + out.stderr
-    assert "demo finished: robot g1_dex" in out.stdout
+def test_demo_g1_does_the_task_with_controller_then_hand(tmp_path: Path) -> None:
+    out = _demo(tmp_path)
+    assert "demo finished: robot g1_dex, operator phases controller, hand" in out.stdout
     assert "input-to-command latency" in out.stdout
-    files = list(tmp_path.glob("g1_dex_*.mcap"))
-    assert len(files) == 1 and str(files[0]) in out.stdout
+    files = sorted(tmp_path.glob("g1_dex_*.mcap"))
+    assert len(files) == 2 and all(str(f) in out.stdout for f in files)
+    task = load_robot("g1_dex").definition.task
+    assert task is not None
+    for f, phase in zip(files, ("controller", "hand"), strict=True):
+        judged = task_done_in_recording(f, task)
+        assert judged["lifted"] and judged["placed"], (phase, judged)
+    assert out.stdout.count("SUCCESS") == 2
     reader = EpisodeReader(files[0])
     topics = {t for t, _, _ in reader.messages()}
     assert reader.complete
@@ -30,6 +42,17 @@ def test_demo_records_an_episode_with_cameras_and_exits_0(tmp_path: Path) -> Non
     for _, _, msg in read_episode(files[0], {"/camera/head"}):
         assert msg["format"] == "jpeg" and image_bytes(msg)[:2] == b"\xff\xd8"
         break
+
+
+@pytest.mark.slow
+def test_demo_panda_does_the_task(tmp_path: Path) -> None:
+    out = _demo(tmp_path, "--robot", "panda")
+    assert "operator phases controller" in out.stdout and "SUCCESS" in out.stdout
+    (episode,) = tmp_path.glob("panda_*.mcap")
+    task = load_robot("panda").definition.task
+    assert task is not None
+    judged = task_done_in_recording(episode, task)
+    assert judged["lifted"] and judged["placed"], judged
 
 
 def test_demo_operator_failure_is_a_clear_error() -> None:

@@ -39,6 +39,8 @@ from mirrorlimb.wire import frames
 log = logging.getLogger(__name__)
 
 IDENTITY = np.array([0.0, 0.0, 0.0, 1.0])
+#: When the demo operator squeezes, s after it starts sending.
+ENGAGE_AT_S = 0.5
 
 
 @dataclass(frozen=True)
@@ -122,11 +124,11 @@ class ControllerOperator:
     async def _on_role(self, data: dict[str, str]) -> None:
         self.role = data.get("role")
 
-    async def run(self, script: ControllerScript, duration_s: float) -> None:
-        """Send frames for ``duration_s`` seconds on a fixed schedule."""
+    async def run(self, script: ControllerScript, duration_s: float, t_from: float = 0.0) -> None:
+        """Send frames on a fixed schedule, of script time ``t_from`` to ``duration_s``."""
         assert self.sio is not None, "connect() first"
         period = 1.0 / self.rate_hz
-        t0 = time.monotonic()
+        t0 = time.monotonic() - t_from
         k = 0
         while True:
             t = time.monotonic() - t0
@@ -136,7 +138,7 @@ class ControllerOperator:
             await self.sio.emit("controller-data", json.dumps(frame, separators=(",", ":")))
             self.sent += 1
             k += 1
-            await asyncio.sleep(max(0.0, t0 + k * period - time.monotonic()))
+            await asyncio.sleep(max(0.0, t0 + t_from + k * period - time.monotonic()))
 
     async def close(self) -> None:
         if self.sio is not None:
@@ -217,11 +219,16 @@ async def run_demo_operator(
     side = task.arm
     scale = float(status["robot_state"]["motion_scale"])
     plan = plan_from_status(task, status, side)
-    script, duration = controller_script(plan, side, scale)
+    script, duration = controller_script(plan, side, scale, engage_at_s=ENGAGE_AT_S)
     op = ControllerOperator(f"https://{host}:{port}", token, cafile=cafile)
     await op.connect()
     try:
-        await op.run(script, duration + 1.0)
+        # up to the end of the lift; then a look at where the object sits in the hand, and
+        # the placing is aimed at that (as a person watching the robot would)
+        t_look = ENGAGE_AT_S + plan.time_of("lift") + 0.2
+        await op.run(script, t_look)
+        await _look_at_grasp(api, plan, task.object, side)
+        await op.run(script, duration + 1.0, t_from=t_look)
         report.controller_frames = op.sent
         report.phases.append("controller")
     finally:
@@ -237,18 +244,22 @@ async def run_demo_operator(
     status = await _settled_status(api)
     await api.record("start")
     plan = plan_from_status(task, status, side)
-    engage_at_s = 0.5
     base = hand_script(plan, side, scale)
 
     def delayed(t: float) -> Mapping[str, Any]:
-        return base(max(0.0, t - engage_at_s))
+        # the plan's clock starts when the engage request is answered (the sender's earlier)
+        return base(max(0.0, time.monotonic() - t_engaged)) if t_engaged else base(0.0)
 
+    t_engaged = 0.0
     sender = SyntheticHandSender(host, udp_port, token=token, script=delayed)
     await sender.start()
     try:
-        await asyncio.sleep(engage_at_s)
+        await asyncio.sleep(ENGAGE_AT_S)
         await api.engage(side, True)
-        await asyncio.sleep(plan.duration_s + 0.8)
+        t_engaged = time.monotonic()
+        await asyncio.sleep(max(0.0, plan.time_of("lift") + 0.2 - (time.monotonic() - t_engaged)))
+        await _look_at_grasp(api, plan, task.object, side)
+        await asyncio.sleep(max(0.0, plan.duration_s + 0.8 - (time.monotonic() - t_engaged)))
         await api.engage(side, False)
         await asyncio.sleep(0.3)
         report.hand_packets = sender.sent
@@ -257,6 +268,14 @@ async def run_demo_operator(
         await sender.close()
     report.progress["hand"] = (await api.status())["robot_state"]["task"]
     return report
+
+
+async def _look_at_grasp(api: DaemonApi, plan: Any, obj: str, side: str) -> None:
+    await asyncio.sleep(0.15)  # the status snapshot is refreshed at 10 Hz
+    rs = (await api.status())["robot_state"]
+    plan.observe_grasp(
+        np.array(rs["objects"][obj]["position"]), np.array(rs["wrists"][side]["position"])
+    )
 
 
 async def _settled_status(api: DaemonApi, settle_s: float = 1.0) -> dict[str, Any]:
