@@ -314,7 +314,7 @@ async def test_reset_api_status_objects_and_task(daemon: Daemon) -> None:
     op = await _operator(daemon)  # engagement needs input to anchor on
     try:
         await op.run(_path({"right": np.zeros(3)}, 0.3, squeeze_until_s=10.0), duration_s=0.6)
-        with pytest.raises(RuntimeError, match="409.*engaged"):
+        with pytest.raises(RuntimeError, match=r"409.*engaged"):
             await api.reset()
     finally:
         await op.close()

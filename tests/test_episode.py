@@ -37,8 +37,9 @@ def _cfg(tmp: Path) -> config.Config:
     return config.load(overrides=loopback_overrides(tmp, **extra))
 
 
-async def _session(d: Daemon) -> None:
-    """A short operator session: controllers (both arms) then the right hand over UDP."""
+async def _session(d: Daemon, *, reset: bool = True) -> None:
+    """A short operator session: controllers (both arms), a scene reset (next seed), then the
+    right hand over UDP."""
     from mirrorlimb.synthetic.hand import PRESETS, SyntheticHandSender, interpolate
     from mirrorlimb.synthetic.operator import ControllerOperator, ControllerState, webxr_delta
 
@@ -63,6 +64,9 @@ async def _session(d: Daemon) -> None:
         await op.run(script, 2.0)
     finally:
         await op.close()
+    if reset:
+        await asyncio.sleep(0.2)  # both arms released: a reset is allowed
+        d.pipeline.request_reset()
     t0 = time.monotonic()
     wrist = np.array([0.3, -0.16, 0.9])
     ident = np.array([0.0, 0.0, 0.0, 1.0])
@@ -110,7 +114,7 @@ def test_every_topic_present_and_valid_against_its_schema(episode: Path) -> None
     expected = {
         "/input/raw", "/input/handle", "/input/hand", "/gate", "/target/left", "/target/right",
         "/ik", "/command/joints",
-        "/state/joints", "/tf", "/metrics",
+        "/state/joints", "/tf", "/metrics", "/task",
     }  # fmt: skip
     assert expected <= set(seen), sorted(seen)
     sources = {m["source"] for _, _, m in read_episode(episode, {"/input/raw"})}
@@ -219,7 +223,7 @@ async def test_failing_disk_stops_recording_and_teleop_goes_on(g1: Robot, tmp_pa
     try:
         await d._api_record("start")
         start = d.pipeline.sim.ee_pose("right")[0].copy()
-        await _session(d)
+        await _session(d, reset=False)
         status = d.status()
         assert status["recording"]["error"], status["recording"]
         assert "No space left" in status["recording"]["error"]
@@ -312,7 +316,7 @@ def _mcap_library_messages(path: Path, topics: set[str]) -> tuple[list[Any], dic
                 elif isinstance(rec, Message) and channels.get(rec.channel_id) in topics:
                     out.append((channels[rec.channel_id], rec.log_time, bytes(rec.data)))
                 elif isinstance(rec, Metadata) and rec.name == "mirrorlimb":
-                    meta = dict(rec.metadata)
+                    meta.update(rec.metadata)
     return out, meta
 
 

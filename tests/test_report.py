@@ -19,6 +19,7 @@ from mirrorlimb import cli
 from mirrorlimb.config import RecordConfig
 from mirrorlimb.episodes import topics as ms
 from mirrorlimb.episodes.report import collect, objects_figure, write_report
+from mirrorlimb.episodes.summary import summarize
 from mirrorlimb.episodes.writer import Recorder
 from mirrorlimb.errors import MirrorlimbError, RecordingError
 
@@ -114,14 +115,12 @@ def test_demo_report_has_every_figure_drawn(demo_report: Path) -> None:
     assert list(page.figures) == FIGURES
     _check_images(page)
     drawn = {k for k, f in page.figures.items() if f["has_data"]}
-    assert drawn == set(FIGURES) - {"objects"}
-    assert page.absent == [
-        "/tf object/<name> frames (no objects recorded)",
-        "/task events (none recorded)",
-    ]
+    assert drawn == set(FIGURES)  # the session's objects and its scene reset are drawn too
+    assert page.absent == ["none"]
     text = " ".join(page.text)
-    assert "demo_episode.mcap" in text and "g1_dex" in text and "3.713 s" in text
-    assert "unknown" in text  # no task or outcome in this older episode
+    duration = summarize(DEMO)["duration_s"]
+    assert "demo_episode.mcap" in text and "g1_dex" in text and f"{duration:.3f} s" in text
+    assert "put the can on the plate" in text and "reset" in text
 
 
 def test_the_gate_figure_shows_the_layers_that_failed(demo_report: Path) -> None:

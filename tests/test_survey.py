@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 from typing import Any
 
@@ -232,11 +233,12 @@ def test_info_dir_on_an_empty_folder_and_bad_gap(
     assert "not a positive number of ms" in capsys.readouterr().err
 
 
-def test_info_file_still_works_and_shows_unknown_task(capsys: pytest.CaptureFixture[str]) -> None:
+def test_info_file_still_works_and_shows_the_task(capsys: pytest.CaptureFixture[str]) -> None:
     assert cli.main(["info", str(DEMO)]) == 0
     out = capsys.readouterr().out
-    assert "state     complete" in out and "task      unknown   outcome unknown" in out
-    assert "gate      580 decisions" in out
+    # the checked-in session moves the arms and resets the scene: the can is never placed
+    assert "state     complete" in out and "task      put the can on the plate   failure" in out
+    assert re.search(r"gate      \d+ decisions", out)
 
 
 def test_info_file_shows_task_and_outcome(
