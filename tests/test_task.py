@@ -232,3 +232,40 @@ def test_replay_of_a_task_episode_with_a_reset_is_exact(tmp_path: Path, panda: R
     result = replay(path, check=True)
     assert result.ticks > 500 and result.mismatched_ticks == 0
     assert result.max_abs_diff_rad == 0.0
+
+
+def test_out_of_reach_target_holds_the_nearest_pose_and_says_so(g1: Robot) -> None:
+    """The controller moves the target 50 cm forward (the G1's wrist reaches ~22 cm), holds it
+    there and brings it back: the wrist stops at the edge of its reach and stays still (no
+    posture hop), ``reachable`` is false meanwhile and true again once back in reach."""
+    from mirrorlimb.inputs.webxr import ingest_payload
+    from mirrorlimb.synthetic.operator import ControllerState, controller_frame, webxr_delta
+    from mirrorlimb.wire.webxr import SOURCE_HANDLE
+
+    hub = InputHub()
+    p = Pipeline(config.Config(), g1, hub)
+    p0 = np.array([0.2, 1.0, -0.3])
+
+    def state(t: float) -> dict[str, ControllerState]:
+        d = min(max((t - 0.2) / 3.0, 0.0), 1.0) if t < 5.2 else max(1.0 - (t - 5.2) / 3.0, 0.0)
+        pos = p0 + webxr_delta(np.array([0.5, 0.0, 0.0]) * d / p.motion_scale)
+        return {"right": ControllerState(pos, squeeze=1.0 if t > 0.2 else 0.0)}
+
+    idx = p.arms["right"].idx
+    prev = p.q_cmd[idx].copy()
+    steps, held, reachable = [], [], []
+    for k in range(900):
+        t = k * 0.01
+        ingest_payload(hub, SOURCE_HANDLE, json.dumps(controller_frame(k, state(t))), k * 10**7)
+        p.tick(k * 10**7)
+        steps.append(float(np.max(np.abs(p.q_cmd[idx] - prev))))
+        prev = p.q_cmd[idx].copy()
+        reachable.append(p.arm_reachable("right"))
+        if 4.0 <= t <= 5.2:  # the target sits far out of reach
+            held.append(p.sim.ee_pose("right")[0])
+    assert not any(reachable[400:520]) and all(reachable[-50:])
+    assert max(steps) <= 0.031  # the joint speed limit per tick: no jump anywhere
+    wrists = np.array(held)
+    assert float(np.max(np.ptp(wrists, axis=0))) < 0.002  # holds still at its nearest pose
+    start, _ = Pipeline(config.Config(), g1, InputHub()).sim.ee_pose("right")
+    assert wrists[0][0] - start[0] > 0.2  # it did go as far forward as it could
