@@ -119,7 +119,6 @@ def run_browser(st: ServerThread, duration_s: float, mode: str) -> dict[str, Any
         page.wait_for_selector("body[data-ready='true'][data-role='controller']", timeout=30000)
         if mode == "hands":
             page.evaluate("window.__xrDevice.primaryInputMode = 'hand'")
-            page.locator("input[name='mode'][value='hands']").dispatch_event("click")
         page.click("#enter-xr")
         page.wait_for_selector("body[data-in-xr='true']", timeout=30000)
         page.evaluate(_MOTION_JS)

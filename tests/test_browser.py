@@ -106,11 +106,10 @@ def page(server: ServerThread) -> Iterator[Any]:
 
 
 def set_mode(page: Any, mode: str) -> None:
-    """Pick the input mode on the page and the matching emulated input on the device."""
+    """Switch what the emulated runtime reports (controllers held or put down); the page has
+    no mode choice of its own."""
     device_mode = "hand" if mode == "hands" else "controller"
     page.evaluate(f"window.__xrDevice.primaryInputMode = '{device_mode}'")
-    # iwer's canvas overlays the 2D page, so dispatch the click on the radio itself.
-    page.locator(f"input[name='mode'][value='{mode}']").dispatch_event("click")
 
 
 def fresh_sample(server: ServerThread, kind: str, side: str, after_frames: int = 10) -> Any:
@@ -170,3 +169,30 @@ def test_hand_tracking_arrives_as_26_joint_hands(page: Any, server: ServerThread
     assert server.hub.stats["webxr_hand"].drops == {}
     text = page.inner_text("body")
     assert "webxr_hand" in text and "browser-test" in text
+
+
+def test_switching_controllers_hands_controllers_mid_session_keeps_input_flowing(
+    page: Any, server: ServerThread
+) -> None:
+    """No page action between the switches: the page sends what the runtime reports."""
+    set_mode(page, "controllers")
+    fresh_sample(server, "handle", "right")
+    set_mode(page, "hands")
+    for side in ("left", "right"):
+        hand = fresh_sample(server, "hand", side)
+        assert hand.frame.joint_positions.shape == (26, 3)
+    # Controllers put down: their stream stops while the hands keep coming.
+    handle_seq = server.hub.handle["right"].get().seq
+    fresh_sample(server, "hand", "right")
+    assert server.hub.handle["right"].get().seq == handle_seq
+    page.wait_for_function("document.getElementById('tracking').textContent.includes('hand')")
+
+    set_mode(page, "controllers")
+    for side in ("left", "right"):
+        back = fresh_sample(server, "handle", side)
+        assert back.seq > handle_seq and back.frame.handedness == side
+    hand_seq = server.hub.hand["right"].get().seq
+    fresh_sample(server, "handle", "right")
+    assert server.hub.hand["right"].get().seq == hand_seq
+    assert server.hub.stats["webxr_handle"].drops == {}
+    assert server.hub.stats["webxr_hand"].drops == {}

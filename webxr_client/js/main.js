@@ -1,4 +1,4 @@
-// The 2D page: connection, daemon status, mode choice, "Enter XR", engage toggles.
+// The 2D page: connection, daemon status, "Enter XR", engage toggles.
 // Reads the token from ?token= in its own URL; ?emulate=1 installs the iwer WebXR emulator.
 import { io } from '/vendor/socket.io-client/socket.io.esm.min.js';
 import { XrStreamer } from './xr.js';
@@ -18,11 +18,6 @@ async function installEmulator() {
   window.__iwer = iwer;
 }
 
-function mode() {
-  const checked = document.querySelector('input[name="mode"]:checked');
-  return checked ? checked.value : 'controllers';
-}
-
 function render() {
   const conn = state.connected ? 'connected' : state.error ? `not connected: ${state.error}` : 'connecting…';
   $('conn-state').textContent = conn;
@@ -33,7 +28,8 @@ function render() {
     ? `${xr.sessionType}, space ${xr.refSpace}${xr.visible ? '' : ', hidden (not sending)'}`
     : 'not in XR';
   const tracking = xr && xr.inSession ? xr.tracking : '-';
-  $('tracking').textContent = tracking === 'lost' ? 'TRACKING LOST' : tracking;
+  $('tracking').textContent = tracking === 'lost' ? 'TRACKING LOST'
+    : tracking === 'tracked' ? xr.inputs : tracking;
   $('tracking').className = tracking === 'lost' ? 'bad' : '';
   $('enter-xr').textContent = xr && xr.inSession ? 'Exit XR' : 'Enter XR';
   for (const arm of ['left', 'right']) {
@@ -97,7 +93,7 @@ function send(event, frame) {
   return true;
 }
 
-const streamer = new XrStreamer({ send, mode, view, onState: (s) => { state.xr = s; render(); } });
+const streamer = new XrStreamer({ send, view, onState: (s) => { state.xr = s; render(); } });
 window.__streamer = streamer;
 
 async function api(path, body) {

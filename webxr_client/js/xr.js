@@ -8,8 +8,7 @@ import { encodeController, encodeHand } from './wire.js';
 export class XrStreamer {
   /**
    * @param {{send: (event: string, frame: object) => boolean, onState: (s: object) => void,
-   *          mode: () => string, view?: object}} hooks  mode() returns 'controllers' or
-   *          'hands'; view: a SceneView that renders the session
+   *          view?: object}} hooks  view: a SceneView that renders the session
    */
   constructor(hooks) {
     this.hooks = hooks;
@@ -21,6 +20,7 @@ export class XrStreamer {
     this.seq = { 'controller-data': 0, 'hand-data': 0 };
     this.sent = { 'controller-data': 0, 'hand-data': 0 };
     this.tracking = 'none';
+    this.inputs = '';
     this.viewRenders = false;
     this._onFrame = this._onFrame.bind(this);
     this.sample = this.sample.bind(this);
@@ -113,34 +113,52 @@ export class XrStreamer {
     this.sample(t, frame);
   }
 
-  /** Sample the input sources of this XR frame and send one frame (called once per frame). */
+  /**
+   * Sample the input sources of this XR frame (called once per frame) and send what the
+   * runtime reports, per side: a `controller-data` entry for a source holding a controller
+   * (a gamepad and a grip pose, no hand), a `hand-data` entry for a tracked hand. Both events
+   * go out in the same frame when both kinds are tracked. session.inputSources is read afresh
+   * every frame, so putting the controllers down (the runtime switches to hand tracking) and
+   * picking them up again needs no page action; the daemon picks per arm (docs/teleop.md).
+   */
   sample(t, frame) {
     const session = frame.session;
     const ref = this.refSpace;
     if (!ref || !this.visible || document.visibilityState === 'hidden') return;
-    const mode = this.hooks.mode();
-    const wantHands = mode === 'hands';
-    const data = [];
+    const controllers = [];
+    const hands = [];
     let sources = 0;
     let index = 0;
     for (const source of session.inputSources) {
       index += 1;
-      if (wantHands ? !source.hand : source.hand || !source.gripSpace) continue;
-      sources += 1;
-      const item = wantHands
-        ? encodeHand(frame, source, ref, index)
-        : encodeController(frame, source, ref, index);
-      if (item && !data.some((d) => d.handedness === item.handedness)) data.push(item);
+      if (source.hand) {
+        sources += 1;
+        const item = encodeHand(frame, source, ref, index);
+        if (item && !hands.some((d) => d.handedness === item.handedness)) hands.push(item);
+      } else if (source.gamepad && source.gripSpace) {
+        sources += 1;
+        const item = encodeController(frame, source, ref, index);
+        if (item && !controllers.some((d) => d.handedness === item.handedness)) controllers.push(item);
+      }
     }
-    const tracking = data.length ? 'tracked' : sources ? 'lost' : 'none';
-    if (tracking !== this.tracking) {
+    const inputs = [
+      ...controllers.map((d) => `${d.handedness} controller`),
+      ...hands.map((d) => `${d.handedness} hand`),
+    ].sort().join(', ');
+    const tracking = inputs ? 'tracked' : sources ? 'lost' : 'none';
+    if (tracking !== this.tracking || inputs !== this.inputs) {
       this.tracking = tracking;
+      this.inputs = inputs;
       this._state();
     }
-    if (!data.length) return;
-    const event = wantHands ? 'hand-data' : 'controller-data';
+    const now = Date.now();
+    if (controllers.length) this._send('controller-data', now, controllers);
+    if (hands.length) this._send('hand-data', now, hands);
+  }
+
+  _send(event, timestamp, data) {
     const next = this.seq[event] + 1;
-    if (this.hooks.send(event, { timestamp: Date.now(), seq: next, data })) {
+    if (this.hooks.send(event, { timestamp, seq: next, data })) {
       this.seq[event] = next;
       this.sent[event] += 1;
     }
@@ -153,6 +171,7 @@ export class XrStreamer {
       refSpace: this.refSpaceType,
       visible: this.visible,
       tracking: this.tracking,
+      inputs: this.inputs,
     });
   }
 }
