@@ -510,3 +510,67 @@ async def test_replaying_the_raw_payloads_reproduces_the_hub(
     live_hand, hand_again = hub.hand["left"].get(), replayed.hand["left"].get()
     assert live_hand is not None and hand_again is not None
     np.testing.assert_array_equal(hand_again.frame.joint_positions, live_hand.frame.joint_positions)
+
+
+async def test_pairing_exchanges_a_code_for_the_token(
+    make_server: MakeServer, http: aiohttp.ClientSession, clients: Callable[[], Client]
+) -> None:
+    now = [10**12]
+    server = await make_server(clock_ns=lambda: now[0])
+    base = f"https://127.0.0.1:{server.port}"
+    auth = {"Authorization": f"Bearer {TOKEN}"}
+    async with http.post(base + "/api/pair/new") as r:
+        assert r.status == 401  # making a code needs the token
+    async with http.post(base + "/api/pair/new", headers=auth) as r:
+        assert r.status == 200
+        made = await r.json()
+    code = made["code"]
+    assert len(code) == 6 and code.isdigit() and made["expires_in_s"] == 300
+    wrong = f"{(int(code) + 1) % 10**6:06d}"
+    answers = []
+    for body in ({"code": wrong}, {"code": "12"}, {}, {"code": 123456}):
+        async with http.post(base + "/api/pair", json=body) as r:
+            answers.append((r.status, await r.json()))
+    # Every wrong guess gets the same answer, and no token.
+    assert answers == [(403, {"ok": False, "error": "wrong or expired pairing code"})] * 4
+    async with http.post(
+        base + "/api/pair", json={"code": code}, headers={"Origin": "https://evil.example"}
+    ) as r:
+        assert r.status == 403 and "cross-origin" in (await r.json())["error"]
+    async with http.post(base + "/api/pair", json={"code": code}) as r:
+        assert r.status == 200 and r.headers["Cache-Control"] == "no-store"
+        token = (await r.json())["token"]
+    assert token == TOKEN
+    c = clients()
+    await c.connect(server.port, token=token)
+    await wait_until(lambda: c.roles == ["controller"])
+    async with http.post(base + "/api/pair", json={"code": code}) as r:
+        assert r.status == 403  # single use
+    # Expiry, with the server's clock.
+    async with http.post(base + "/api/pair/new", headers=auth) as r:
+        code = (await r.json())["code"]
+    now[0] += 300 * 10**9
+    async with http.post(base + "/api/pair", json={"code": code}) as r:
+        assert r.status == 403
+
+
+async def test_pairing_refuses_after_five_wrong_codes_a_minute(
+    make_server: MakeServer, http: aiohttp.ClientSession
+) -> None:
+    now = [10**12]
+    server = await make_server(clock_ns=lambda: now[0])
+    base = f"https://127.0.0.1:{server.port}"
+    code = server.new_pairing_code().code
+    wrong = f"{(int(code) + 1) % 10**6:06d}"
+    for _ in range(5):
+        async with http.post(base + "/api/pair", json={"code": wrong}) as r:
+            assert r.status == 403
+    async with http.post(base + "/api/pair", json={"code": code}) as r:
+        assert r.status == 429
+        assert r.headers["Retry-After"] == "60"
+        body = await r.json()
+    assert "too many wrong codes" in body["error"] and "token" not in body
+    assert server.web_snapshot(0)["rejected"] == {"pair_wrong_code": 5, "pair_limited": 1}
+    now[0] += 60 * 10**9
+    async with http.post(base + "/api/pair", json={"code": code}) as r:
+        assert r.status == 200 and (await r.json())["token"] == TOKEN

@@ -11,11 +11,14 @@ One aiohttp application on one TLS port serves
   ``controller-data`` (paper Table 2 + ``seq``) and ``hand-data`` (Table 1 + ``seq``), each a
   JSON object or a string holding one, in WebXR ``local-floor`` coordinates;
 - the HTTP API: ``GET /api/status``, ``POST /api/record/{start,stop,discard}``,
-  ``POST /api/engage``, ``GET /api/latest/{handle,hand}``.
+  ``POST /api/engage``, ``GET /api/latest/{handle,hand}``, ``POST /api/pair/new``;
+- pairing: ``POST /api/pair {"code": "123456"}`` exchanges the current pairing code
+  (:mod:`mirrorlimb.transport.pairing`) for the token.
 
-Every Socket.IO connection and API call carries the daemon's token (``auth={"token": T}``;
-``Authorization: Bearer T`` or ``?token=T``), compared in constant time. Browser origins other
-than the server's own (``https://<certificate name or address>:<port>``) are refused.
+Every Socket.IO connection and API call but ``POST /api/pair`` carries the daemon's token
+(``auth={"token": T}``; ``Authorization: Bearer T`` or ``?token=T``), compared in constant
+time. Browser origins other than the server's own
+(``https://<certificate name or address>:<port>``) are refused.
 
 Input path, per message: first the connection-level checks, ``not_controller`` (only one
 client controls at a time, the others observe) and ``rate_limited`` (per client and event, a
@@ -60,6 +63,7 @@ from mirrorlimb.inputs.webxr import put_frame
 from mirrorlimb.logs import RateLimitedLog
 from mirrorlimb.priority import TickPacer
 from mirrorlimb.transport import tls
+from mirrorlimb.transport.pairing import PairCode, PairingCodes, PairStatus
 from mirrorlimb.wire import schema
 from mirrorlimb.wire.webxr import (
     EVENT_HAND,
@@ -97,6 +101,8 @@ VENDOR_DIRS: dict[str, str] = {
 RECORD_ACTIONS = ("start", "stop", "discard")
 #: Token-bucket depth in seconds of ``max_rate_hz``: absorbs frame-time jitter, not floods.
 RATE_BURST_S = 0.25
+#: API routes that need no token (the pairing exchange: the page has no token yet).
+PUBLIC_API_PATHS = frozenset({"/api/pair"})
 #: Engine.IO / Socket.IO packet framing around a payload (event name, brackets, prefixes).
 ENGINEIO_OVERHEAD_BYTES = 1024
 
@@ -199,6 +205,8 @@ class WebServer:
         #: called with a client's sid when it disconnects (e.g. transport.scene)
         self.disconnect_hooks: list[Callable[[str], None]] = []
         self._closed = False
+        #: the pairing code (``serve`` prints one; ``POST /api/pair/new`` makes another)
+        self.pairing = PairingCodes()
         # Last sender timestamp (Unix ms) per stream, for the latest-frame documents.
         self._last_timestamp_ms = {STREAM_HANDLE: 0, STREAM_HAND: 0}
 
@@ -307,7 +315,7 @@ class WebServer:
             if origin is not None and origin not in self._origins:
                 self._reject("api_bad_origin")
                 return web.json_response({"error": "cross-origin request refused"}, status=403)
-            if not self._token_ok(_bearer(request)):
+            if request.path not in PUBLIC_API_PATHS and not self._token_ok(_bearer(request)):
                 self._reject("api_bad_token")
                 return web.json_response(
                     {"error": "missing or wrong token (Authorization: Bearer T or ?token=T)"},
@@ -332,6 +340,7 @@ class WebServer:
         r.add_post("/api/reset", self._api_reset)
         r.add_get("/api/latest/handle", self._api_latest_handle)
         r.add_get("/api/latest/hand", self._api_latest_hand)
+        self._add_pairing_routes()
         modules = self.client_dir / "js"
         if modules.is_dir():
             r.add_static("/js/", modules, follow_symlinks=False)
@@ -457,6 +466,56 @@ class WebServer:
         if doc is None:
             return web.json_response({"error": "no hand frame yet"}, status=404)
         return web.json_response(doc, dumps=_dumps)
+
+    # ------------------------------------------------------------------ pairing
+
+    def _add_pairing_routes(self) -> None:
+        self.app.router.add_post("/api/pair", self._api_pair)
+        self.app.router.add_post("/api/pair/new", self._api_pair_new)
+
+    def new_pairing_code(self) -> PairCode:
+        """A fresh pairing code (the previous one stops working)."""
+        return self.pairing.new(self._clock_ns())
+
+    async def _api_pair_new(self, request: web.Request) -> web.StreamResponse:
+        code = self.new_pairing_code()
+        return web.json_response(
+            {"ok": True, "code": code.code, "expires_in_s": self.pairing.ttl_ns // 1_000_000_000}
+        )
+
+    async def _api_pair(self, request: web.Request) -> web.StreamResponse:
+        """``{"code": "123456"}`` -> ``{"token": T}``; 403 for any wrong, used or expired code,
+        429 (with ``Retry-After``) after too many wrong ones from this address."""
+        try:
+            body = await self._read_json(request)
+        except ProtocolError:
+            body = None
+        given = body.get("code") if isinstance(body, dict) else None
+        address = request.remote or "?"
+        now_ns = self._clock_ns()
+        outcome = self.pairing.exchange(address, given, now_ns)
+        if outcome.status is PairStatus.OK:
+            log.warning("paired a client from %s", address)
+            return web.json_response({"ok": True, "token": self._token.decode()})
+        if outcome.status is PairStatus.LIMITED:
+            self._reject("pair_limited")
+            self._rlog.warning(
+                "pair_limited", now_ns, "pairing from %s refused: too many wrong codes", address
+            )
+            return web.json_response(
+                {
+                    "ok": False,
+                    "error": "too many wrong codes from this address: try again in "
+                    f"{outcome.retry_after_s} s (`mirrorlimb pair` prints a new code)",
+                    "retry_after_s": outcome.retry_after_s,
+                },
+                status=429,
+                headers={"Retry-After": str(outcome.retry_after_s)},
+            )
+        self._reject("pair_wrong_code")
+        return web.json_response(
+            {"ok": False, "error": "wrong or expired pairing code"}, status=403
+        )
 
     # ------------------------------------------------------------------ latest frames
 
