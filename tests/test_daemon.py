@@ -284,3 +284,37 @@ async def test_failed_start_gives_the_cpus_back(g1: Robot, tmp_path: Path) -> No
         await d.shutdown()
     finally:
         busy.close()
+
+
+async def test_banner_pairing_code_qr_and_mirrorlimb_pair(
+    daemon: Daemon, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from mirrorlimb import cli
+    from mirrorlimb.transport.pairing import PairStatus
+
+    assert isinstance(daemon.out, io.StringIO) and daemon.web is not None
+    banner = daemon.out.getvalue()
+    port = daemon.web.port
+    m = re.search(
+        rf"or open https://127\.0\.0\.1:{port}/ and enter the pairing code (\d{{3}}) (\d{{3}})",
+        banner,
+    )
+    assert m, banner
+    first = m[1] + m[2]
+    assert "▀" in banner or "▄" in banner  # the QR code of the token URL
+    access = daemon.access_file
+    assert access is not None and access.stat().st_mode & 0o777 == 0o600
+    assert TOKEN in access.read_text()
+
+    assert await asyncio.to_thread(cli.main, ["pair"]) == 0
+    out = capsys.readouterr().out
+    m2 = re.search(r"pairing code: (\d{3}) (\d{3})", out)
+    assert m2, out
+    second = m2[1] + m2[2]
+    now = time.monotonic_ns()
+    if first != second:  # the new code replaced the printed one
+        assert daemon.web.pairing.exchange("test", first, now).status is PairStatus.WRONG
+    assert daemon.web.pairing.exchange("test", second, now).status is PairStatus.OK
+
+    await daemon.shutdown()
+    assert not access.exists()

@@ -17,9 +17,10 @@ import pytest
 import socketio
 
 from mirrorlimb.config import ServerConfig
+from mirrorlimb.errors import MirrorlimbError
 from mirrorlimb.inputs.hub import InputHub
 from mirrorlimb.inputs.webxr import ingest_payload
-from mirrorlimb.transport import tls
+from mirrorlimb.transport import local_daemon, tls
 from mirrorlimb.transport.web import WebServer
 from mirrorlimb.wire.hand_topology import OPENXR_JOINT_NAMES
 from mirrorlimb.wire.schema import WEBXR_JOINT_NAMES
@@ -574,3 +575,24 @@ async def test_pairing_refuses_after_five_wrong_codes_a_minute(
     now[0] += 60 * 10**9
     async with http.post(base + "/api/pair", json={"code": code}) as r:
         assert r.status == 200 and (await r.json())["token"] == TOKEN
+
+
+async def test_pair_command_request_pins_the_certificate(
+    make_server: MakeServer, http: aiohttp.ClientSession, cert: tls.CertInfo
+) -> None:
+    server = await make_server()
+    doc = await asyncio.to_thread(
+        local_daemon.request_new_code,
+        server.port,
+        TOKEN,
+        fingerprint_sha256=cert.fingerprint_sha256,
+    )
+    async with http.post(f"https://127.0.0.1:{server.port}/api/pair", json=doc) as r:
+        assert r.status == 200 and (await r.json())["token"] == TOKEN
+    other = "00:" * 31 + "00"
+    with pytest.raises(MirrorlimbError, match="fingerprint differs"):
+        await asyncio.to_thread(
+            local_daemon.request_new_code, server.port, TOKEN, fingerprint_sha256=other
+        )
+    with pytest.raises(MirrorlimbError, match="HTTP 401"):
+        await asyncio.to_thread(local_daemon.request_new_code, server.port, "wrong")

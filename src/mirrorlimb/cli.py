@@ -27,6 +27,7 @@ SUBCOMMANDS: dict[str, str] = {
     "doctor": "check this machine: certificate, ports, offscreen rendering, page packages",
     "robots": "list the robot definitions",
     "config": "print the effective configuration as TOML",
+    "pair": "print a new pairing code of the running daemon (type it on the headset page)",
 }
 
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import gc
+import io
 import json
 import logging
 import os
@@ -37,6 +38,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
+import segno
 
 from mirrorlimb import __version__, config, priority
 from mirrorlimb.config import Config
@@ -50,7 +52,7 @@ from mirrorlimb.robots import Robot, load_robot
 from mirrorlimb.sim.cameras import CameraRig
 from mirrorlimb.sim.scene_export import BodyPoses, load_or_export_scene
 from mirrorlimb.sim.viewer import Viewer
-from mirrorlimb.transport import tls
+from mirrorlimb.transport import local_daemon, tls
 from mirrorlimb.transport.scene import SceneChannel
 from mirrorlimb.transport.udp import UdpHandReceiver
 from mirrorlimb.transport.web import WebServer
@@ -281,6 +283,8 @@ class Daemon:
         self._robot_state: dict[str, Any] = {}
         self._viewer = Viewer()
         self.url = ""
+        #: the access file `mirrorlimb pair` reads (transport/local_daemon.py), while serving
+        self.access_file: Path | None = None
         self.last_episode: Path | None = None
         self.episodes: list[Path] = []
 
@@ -329,6 +333,7 @@ class Daemon:
                 f"cannot listen on UDP {cfg.udp.host}:{cfg.udp.port}: {exc} "
                 "(another mirrorlimb running? choose another --udp-port)"
             ) from None
+        self._write_access_file()
         self._open_viewer()
         # The loaded models leave ~10^5 long-lived objects; a full garbage collection over them
         # stops every thread for ~40 ms (a skipped tick, an event-loop stall). Move them out of
@@ -341,6 +346,19 @@ class Daemon:
         if self.record_on_start:
             await asyncio.to_thread(self._record_action, "start")
         self._banner()
+
+    def _write_access_file(self) -> None:
+        assert self.web is not None and self.cert is not None
+        access = local_daemon.DaemonAccess(
+            port=self.web.port,
+            token=self.token,
+            pid=os.getpid(),
+            fingerprint_sha256=self.cert.fingerprint_sha256,
+        )
+        try:
+            self.access_file = local_daemon.write_access(access)
+        except OSError as exc:
+            log.warning("cannot write the access file (`mirrorlimb pair` needs --token): %s", exc)
 
     async def _attach_scene(self, web_server: WebServer) -> None:
         """Export the scene (cached per model) and attach its GLB route and pose stream."""
@@ -392,9 +410,15 @@ class Daemon:
         assert self.web is not None and self.udp is not None and self.cert is not None
         host = self._headset_host()
         self.url = self.web.url(host)
+        code = self.web.new_pairing_code().code
+        minutes = self.web.pairing.ttl_ns // 60_000_000_000
         lines = [
+            qr_text(self.url),
             f"mirrorlimb {__version__}: robot {self.robot.name} ({self.robot.description})",
             f"open on the headset: {self.url}",
+            f"or open {self.url.split('?', 1)[0]} and enter the pairing code "
+            f"{code[:3]} {code[3:]} (valid {minutes} minutes, once; `mirrorlimb pair` prints "
+            "a new one)",
             f"certificate SHA-256 {self.cert.fingerprint_sha256} ({self.cert.path})",
             f"UDP hand stream on port {self.udp.port}"
             + (" (legacy RealMirror packets accepted)" if self.cfg.udp.legacy else ""),
@@ -441,6 +465,8 @@ class Daemon:
 
     async def shutdown(self) -> None:
         """Stop input, stop the loop, finish the episode (idempotent)."""
+        if self.access_file is not None:
+            local_daemon.remove_access(self.access_file)
         if self.scene is not None:
             await self.scene.close()
         if self.web is not None:
@@ -650,3 +676,10 @@ class Daemon:
 
     def _close_viewer(self) -> None:
         self._viewer.close()
+
+
+def qr_text(url: str) -> str:
+    """``url`` as a QR code drawn with Unicode half blocks (two modules per character row)."""
+    out = io.StringIO()
+    segno.make(url, error="l").terminal(out=out, compact=True, border=2)
+    return out.getvalue().rstrip("\n")
