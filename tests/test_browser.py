@@ -80,7 +80,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerThread]:
 
 
 @pytest.fixture(scope="module")
-def page(server: ServerThread) -> Iterator[Any]:
+def browser() -> Iterator[Any]:
     chromium = require_executable("chromium")
     require(
         (CLIENT_DIR / "node_modules" / "iwer").is_dir()
@@ -89,19 +89,25 @@ def page(server: ServerThread) -> Iterator[Any]:
     )
     from playwright.sync_api import sync_playwright
 
-    errors: list[str] = []
     with sync_playwright() as p:
-        browser = p.chromium.launch(
+        b = p.chromium.launch(
             executable_path=shutil.which(chromium), args=list(HEADLESS_CHROMIUM_ARGS)
         )
-        pg = browser.new_page()
-        pg.on("pageerror", lambda e: errors.append(str(e)))
-        pg.goto(f"https://127.0.0.1:{server.server.port}/?emulate=1&token={TOKEN}")
-        pg.wait_for_selector("body[data-ready='true'][data-role='controller']", timeout=20000)
-        pg.click("#enter-xr")
-        pg.wait_for_selector("body[data-in-xr='true']", timeout=20000)
-        yield pg
-        browser.close()
+        yield b
+        b.close()
+
+
+@pytest.fixture(scope="module")
+def page(server: ServerThread, browser: Any) -> Iterator[Any]:
+    errors: list[str] = []
+    pg = browser.new_page()
+    pg.on("pageerror", lambda e: errors.append(str(e)))
+    pg.goto(f"https://127.0.0.1:{server.server.port}/?emulate=1&token={TOKEN}")
+    pg.wait_for_selector("body[data-ready='true'][data-role='controller']", timeout=20000)
+    pg.click("#enter-xr")
+    pg.wait_for_selector("body[data-in-xr='true']", timeout=20000)
+    yield pg
+    pg.close()
     assert errors == []
 
 
@@ -196,3 +202,46 @@ def test_switching_controllers_hands_controllers_mid_session_keeps_input_flowing
     assert server.hub.hand["right"].get().seq == hand_seq
     assert server.hub.stats["webxr_handle"].drops == {}
     assert server.hub.stats["webxr_hand"].drops == {}
+
+
+def test_page_without_token_pairs_with_the_code_and_connects(
+    server: ServerThread, browser: Any
+) -> None:
+    """A fresh browser profile (no token kept): the page asks for the code; a wrong one is
+    refused on the page, the right one connects Socket.IO and is kept for the next visit."""
+    errors: list[str] = []
+    context = browser.new_context()
+    try:
+        pg = context.new_page()
+        pg.on("pageerror", lambda e: errors.append(str(e)))
+        base = f"https://127.0.0.1:{server.server.port}/"
+
+        async def new_code() -> str:
+            return server.server.new_pairing_code().code
+
+        code = server.call(new_code())
+        pg.goto(base)
+        pg.wait_for_selector("body[data-pairing='true'] #pair-code", state="visible")
+        assert pg.locator("body").get_attribute("data-connected") is None
+        wrong = f"{(int(code) + 1) % 10**6:06d}"
+        pg.fill("#pair-code", wrong)
+        pg.click("#pair-submit")
+        pg.wait_for_function(
+            "document.getElementById('pair-error').textContent.includes('wrong or expired')"
+        )
+        pg.fill("#pair-code", f"{code[:3]} {code[3:]}")
+        pg.click("#pair-submit")
+        pg.wait_for_selector("body[data-pairing='false'][data-connected='true']")
+        assert pg.evaluate("localStorage.getItem('mirrorlimb.token')") == TOKEN
+        # Next visit to the short URL: the kept token, no code asked.
+        pg.reload()
+        pg.wait_for_selector("body[data-connected='true']")
+        assert pg.locator("body").get_attribute("data-pairing") is None
+        # A kept token the daemon no longer accepts (it restarted): back to the code form.
+        pg.evaluate("localStorage.setItem('mirrorlimb.token', 'from-an-old-run')")
+        pg.reload()
+        pg.wait_for_selector("body[data-pairing='true'] #pair-code", state="visible")
+        assert pg.evaluate("localStorage.getItem('mirrorlimb.token')") is None
+    finally:
+        context.close()
+    assert errors == []

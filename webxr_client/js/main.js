@@ -1,11 +1,13 @@
 // The 2D page: connection, daemon status, "Enter XR", engage toggles.
-// Reads the token from ?token= in its own URL; ?emulate=1 installs the iwer WebXR emulator.
+// The token: ?token= in its own URL, else localStorage, else the pairing code form
+// (pairing.js); ?emulate=1 installs the iwer WebXR emulator.
 import { io } from '/vendor/socket.io-client/socket.io.esm.min.js';
 import { XrStreamer } from './xr.js';
 import { SceneView } from './scene.js';
+import { forgetToken, obtainToken } from './pairing.js';
 
 const params = new URLSearchParams(location.search);
-const token = params.get('token') || '';
+const { token, source: tokenSource } = await obtainToken(params);
 const $ = (id) => document.getElementById(id);
 
 const state = { connected: false, role: null, error: null, xr: null, engaged: { left: false, right: false } };
@@ -68,6 +70,12 @@ socket.on('connect_error', (err) => {
   state.connected = false;
   state.error = err.message;
   render();
+  // A kept token from an earlier daemon run (tokens change per start): pair again.
+  if (tokenSource === 'storage' && err.message === 'missing or wrong token') {
+    forgetToken();
+    location.reload();
+    return;
+  }
   // A refusal (bad token) is final for socket.io-client: retry slowly in case the daemon restarts.
   if (!socket.active) setTimeout(() => socket.connect(), 3000);
 });
