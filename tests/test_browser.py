@@ -80,7 +80,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerThread]:
 
 
 @pytest.fixture(scope="module")
-def page(server: ServerThread) -> Iterator[Any]:
+def browser() -> Iterator[Any]:
     chromium = require_executable("chromium")
     require(
         (CLIENT_DIR / "node_modules" / "iwer").is_dir()
@@ -89,28 +89,33 @@ def page(server: ServerThread) -> Iterator[Any]:
     )
     from playwright.sync_api import sync_playwright
 
-    errors: list[str] = []
     with sync_playwright() as p:
-        browser = p.chromium.launch(
+        b = p.chromium.launch(
             executable_path=shutil.which(chromium), args=list(HEADLESS_CHROMIUM_ARGS)
         )
-        pg = browser.new_page()
-        pg.on("pageerror", lambda e: errors.append(str(e)))
-        pg.goto(f"https://127.0.0.1:{server.server.port}/?emulate=1&token={TOKEN}")
-        pg.wait_for_selector("body[data-ready='true'][data-role='controller']", timeout=20000)
-        pg.click("#enter-xr")
-        pg.wait_for_selector("body[data-in-xr='true']", timeout=20000)
-        yield pg
-        browser.close()
+        yield b
+        b.close()
+
+
+@pytest.fixture(scope="module")
+def page(server: ServerThread, browser: Any) -> Iterator[Any]:
+    errors: list[str] = []
+    pg = browser.new_page()
+    pg.on("pageerror", lambda e: errors.append(str(e)))
+    pg.goto(f"https://127.0.0.1:{server.server.port}/?emulate=1&token={TOKEN}")
+    pg.wait_for_selector("body[data-ready='true'][data-role='controller']", timeout=20000)
+    pg.click("#enter-xr")
+    pg.wait_for_selector("body[data-in-xr='true']", timeout=20000)
+    yield pg
+    pg.close()
     assert errors == []
 
 
 def set_mode(page: Any, mode: str) -> None:
-    """Pick the input mode on the page and the matching emulated input on the device."""
+    """Switch what the emulated runtime reports (controllers held or put down); the page has
+    no mode choice of its own."""
     device_mode = "hand" if mode == "hands" else "controller"
     page.evaluate(f"window.__xrDevice.primaryInputMode = '{device_mode}'")
-    # iwer's canvas overlays the 2D page, so dispatch the click on the radio itself.
-    page.locator(f"input[name='mode'][value='{mode}']").dispatch_event("click")
 
 
 def fresh_sample(server: ServerThread, kind: str, side: str, after_frames: int = 10) -> Any:
@@ -170,3 +175,73 @@ def test_hand_tracking_arrives_as_26_joint_hands(page: Any, server: ServerThread
     assert server.hub.stats["webxr_hand"].drops == {}
     text = page.inner_text("body")
     assert "webxr_hand" in text and "browser-test" in text
+
+
+def test_switching_controllers_hands_controllers_mid_session_keeps_input_flowing(
+    page: Any, server: ServerThread
+) -> None:
+    """No page action between the switches: the page sends what the runtime reports."""
+    set_mode(page, "controllers")
+    fresh_sample(server, "handle", "right")
+    set_mode(page, "hands")
+    for side in ("left", "right"):
+        hand = fresh_sample(server, "hand", side)
+        assert hand.frame.joint_positions.shape == (26, 3)
+    # Controllers put down: their stream stops while the hands keep coming.
+    handle_seq = server.hub.handle["right"].get().seq
+    fresh_sample(server, "hand", "right")
+    assert server.hub.handle["right"].get().seq == handle_seq
+    page.wait_for_function("document.getElementById('tracking').textContent.includes('hand')")
+
+    set_mode(page, "controllers")
+    for side in ("left", "right"):
+        back = fresh_sample(server, "handle", side)
+        assert back.seq > handle_seq and back.frame.handedness == side
+    hand_seq = server.hub.hand["right"].get().seq
+    fresh_sample(server, "handle", "right")
+    assert server.hub.hand["right"].get().seq == hand_seq
+    assert server.hub.stats["webxr_handle"].drops == {}
+    assert server.hub.stats["webxr_hand"].drops == {}
+
+
+def test_page_without_token_pairs_with_the_code_and_connects(
+    server: ServerThread, browser: Any
+) -> None:
+    """A fresh browser profile (no token kept): the page asks for the code; a wrong one is
+    refused on the page, the right one connects Socket.IO and is kept for the next visit."""
+    errors: list[str] = []
+    context = browser.new_context()
+    try:
+        pg = context.new_page()
+        pg.on("pageerror", lambda e: errors.append(str(e)))
+        base = f"https://127.0.0.1:{server.server.port}/"
+
+        async def new_code() -> str:
+            return server.server.new_pairing_code().code
+
+        code = server.call(new_code())
+        pg.goto(base)
+        pg.wait_for_selector("body[data-pairing='true'] #pair-code", state="visible")
+        assert pg.locator("body").get_attribute("data-connected") is None
+        wrong = f"{(int(code) + 1) % 10**6:06d}"
+        pg.fill("#pair-code", wrong)
+        pg.click("#pair-submit")
+        pg.wait_for_function(
+            "document.getElementById('pair-error').textContent.includes('wrong or expired')"
+        )
+        pg.fill("#pair-code", f"{code[:3]} {code[3:]}")
+        pg.click("#pair-submit")
+        pg.wait_for_selector("body[data-pairing='false'][data-connected='true']")
+        assert pg.evaluate("localStorage.getItem('mirrorlimb.token')") == TOKEN
+        # Next visit to the short URL: the kept token, no code asked.
+        pg.reload()
+        pg.wait_for_selector("body[data-connected='true']")
+        assert pg.locator("body").get_attribute("data-pairing") is None
+        # A kept token the daemon no longer accepts (it restarted): back to the code form.
+        pg.evaluate("localStorage.setItem('mirrorlimb.token', 'from-an-old-run')")
+        pg.reload()
+        pg.wait_for_selector("body[data-pairing='true'] #pair-code", state="visible")
+        assert pg.evaluate("localStorage.getItem('mirrorlimb.token')") is None
+    finally:
+        context.close()
+    assert errors == []
