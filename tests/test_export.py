@@ -508,9 +508,23 @@ def test_an_episode_without_the_cameras_of_the_others_is_refused(
 
 
 def test_no_task_text_is_an_error_unless_given(tmp_path: Path) -> None:
-    with pytest.raises(RecordingError, match=r"demo_episode\.mcap has no task text.*--task"):
-        export([DATA / "demo_episode.mcap"], tmp_path / "ds", workers=1)
+    untitled = write_episode(tmp_path / "untitled", duration_s=0.5, task=None)
+    with pytest.raises(RecordingError, match=rf"{untitled.name} has no task text.*--task"):
+        export([untitled], tmp_path / "ds", workers=1)
     _nothing_left(tmp_path / "ds")
+
+
+def test_the_checked_in_episode_exports_with_its_task_and_keeps_scheduling(
+    tmp_path: Path,
+) -> None:
+    import os
+
+    before = (os.sched_getscheduler(0), os.sched_getparam(0))
+    untitled = write_episode(tmp_path / "cam", duration_s=0.5)
+    export([untitled], tmp_path / "cam_ds", workers=1)  # SVT-AV1 encodes in this thread
+    assert (os.sched_getscheduler(0), os.sched_getparam(0)) == before
+    result = export([DATA / "demo_episode.mcap"], tmp_path / "ds", workers=1)
+    assert result.tasks == ["put the can on the plate"]
 
 
 def test_a_failure_midway_leaves_nothing_half_written(episodes: list[Path], tmp_path: Path) -> None:

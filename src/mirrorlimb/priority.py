@@ -17,10 +17,12 @@ thread id); elsewhere every call here is a no-op that says so.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import threading
 import time
+from collections.abc import Iterator
 
 from .errors import ConfigError
 
@@ -223,3 +225,24 @@ def join(thread: threading.Thread | None, timeout_s: float) -> None:
     if alive(thread) and thread is not threading.current_thread():
         assert thread is not None
         thread.join(timeout_s)
+
+
+@contextlib.contextmanager
+def keep_current_thread_scheduling() -> Iterator[None]:
+    """Put the calling thread's scheduling policy back as it was after the block.
+
+    Some libraries change the scheduling of the threads they touch: SVT-AV1 (the AV1 encoder
+    of ``mirrorlimb export``), run as root, switches its caller to SCHED_FIFO 99, which would
+    then outrank everything on the machine for the rest of the process's life.
+    """
+    try:
+        policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    except OSError:  # not supported here: nothing to keep
+        yield
+        return
+    try:
+        yield
+    finally:
+        with contextlib.suppress(OSError):
+            if os.sched_getscheduler(0) != policy or os.sched_getparam(0) != param:
+                os.sched_setscheduler(0, policy, param)

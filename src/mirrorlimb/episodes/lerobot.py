@@ -45,6 +45,7 @@ import numpy as np
 import numpy.typing as npt
 import orjson
 
+from mirrorlimb import priority
 from mirrorlimb.episodes import lerobot_stats
 from mirrorlimb.episodes.reader import METADATA_NAME, EpisodeReader, image_bytes
 from mirrorlimb.errors import RecordingError
@@ -490,6 +491,17 @@ def encode_camera(
     source: Path,
 ) -> VideoShard:
     """Encode frame ``k`` = image ``pick[k]`` into an MP4 (pts ``k`` in a 1/fps time base)."""
+    with priority.keep_current_thread_scheduling():  # SVT-AV1 as root: SCHED_FIFO 99
+        return _encode_camera(jpegs, pick, options, threads, source)
+
+
+def _encode_camera(
+    jpegs: Sequence[bytes],
+    pick: npt.NDArray[np.int64],
+    options: ExportOptions,
+    threads: int | None,
+    source: Path,
+) -> VideoShard:
     import av
 
     # SVT-AV1 prints its configuration to stderr for every encoder; errors only, unless asked
