@@ -79,7 +79,7 @@ def build_mjspec(robot: Robot) -> mujoco.MjSpec:
     spec.option.noslip_iterations = d.physics.noslip_iterations
     if robot.sim_cfg.sleep:
         # resting objects drop out of collision and the solver until something touches
-        # them (~35 % of a step with three objects on the table); actuated trees, the
+        # them (a large part of a step; docs/recording.md has the figures); actuated trees, the
         # robot's, never sleep
         spec.option.enableflags |= int(mujoco.mjtEnableBit.mjENBL_SLEEP)
     spec.compiler.autolimits = True
