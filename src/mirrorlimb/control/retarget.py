@@ -8,9 +8,9 @@ are :class:`HandMapper` s (what the pipeline drives), made by :func:`make_retarg
     the human wrist, expressed in the wrist's own frame (so arm motion does not matter), scaled
     to the robot hand and rotated into the robot's wrist frame. A few projected
     Levenberg-Marquardt iterations on the hand's joints (fingertip Jacobians of the compiled
-    kernels, from the Pinocchio model's chain; warm started, box limits) make the robot tips match them, with extra weight on the thumb-index
-    and thumb-middle vectors, and a pinch prior that pulls the robot thumb and index tips
-    together when the human pinches.
+    kernels, from the Pinocchio model's chain; warm started, box limits) make the robot tips
+    match them, with extra weight on the thumb-index and thumb-middle vectors, and a pinch
+    prior that pulls the robot thumb and index tips together when the human pinches.
 
 ``"gripper"`` (:class:`GripperMapper`)
     One opening from the human thumb-index tip distance, or from a trigger.
