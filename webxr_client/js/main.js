@@ -1,12 +1,14 @@
-// The 2D page: connection, daemon status, mode choice, "Enter XR", engage toggles.
-// Reads the token from ?token= in its own URL; ?emulate=1 installs the iwer WebXR emulator.
+// The 2D page: connection, daemon status, "Enter XR", engage toggles.
+// The token: ?token= in its own URL, else localStorage, else the pairing code form
+// (pairing.js); ?emulate=1 installs the iwer WebXR emulator.
 import { io } from '/vendor/socket.io-client/socket.io.esm.min.js';
 import { XrStreamer } from './xr.js';
 import { SceneView } from './scene.js';
 import { CameraPanel, Hud } from './hud.js';
+import { forgetToken, obtainToken } from './pairing.js';
 
 const params = new URLSearchParams(location.search);
-const token = params.get('token') || '';
+const { token, source: tokenSource } = await obtainToken(params);
 const $ = (id) => document.getElementById(id);
 
 const state = { connected: false, role: null, error: null, xr: null, engaged: { left: false, right: false } };
@@ -19,11 +21,6 @@ async function installEmulator() {
   window.__iwer = iwer;
 }
 
-function mode() {
-  const checked = document.querySelector('input[name="mode"]:checked');
-  return checked ? checked.value : 'controllers';
-}
-
 function render() {
   const conn = state.connected ? 'connected' : state.error ? `not connected: ${state.error}` : 'connecting…';
   $('conn-state').textContent = conn;
@@ -34,7 +31,8 @@ function render() {
     ? `${xr.sessionType}, space ${xr.refSpace}${xr.visible ? '' : ', hidden (not sending)'}`
     : 'not in XR';
   const tracking = xr && xr.inSession ? xr.tracking : '-';
-  $('tracking').textContent = tracking === 'lost' ? 'TRACKING LOST' : tracking;
+  $('tracking').textContent = tracking === 'lost' ? 'TRACKING LOST'
+    : tracking === 'tracked' ? xr.inputs : tracking;
   $('tracking').className = tracking === 'lost' ? 'bad' : '';
   $('enter-xr').textContent = xr && xr.inSession ? 'Exit XR' : 'Enter XR';
   for (const arm of ['left', 'right']) {
@@ -73,6 +71,12 @@ socket.on('connect_error', (err) => {
   state.connected = false;
   state.error = err.message;
   render();
+  // A kept token from an earlier daemon run (tokens change per start): pair again.
+  if (tokenSource === 'storage' && err.message === 'missing or wrong token') {
+    forgetToken();
+    location.reload();
+    return;
+  }
   // A refusal (bad token) is final for socket.io-client: retry slowly in case the daemon restarts.
   if (!socket.active) setTimeout(() => socket.connect(), 3000);
 });
@@ -115,7 +119,7 @@ function send(event, frame) {
   return true;
 }
 
-const streamer = new XrStreamer({ send, mode, view, onState: (s) => { state.xr = s; render(); } });
+const streamer = new XrStreamer({ send, view, onState: (s) => { state.xr = s; render(); } });
 window.__streamer = streamer;
 
 async function api(path, body) {
