@@ -6,9 +6,11 @@ but fails it when ``MIRRORLIMB_REQUIRE_ALL=1`` (set by .ci/run): in CI nothing m
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import os
 import shutil
+from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
 
@@ -106,3 +108,33 @@ def task_done_in_recording(path: str | os.PathLike[str], task: Any) -> dict[str,
         "dz_m": dz,
         "drift_m": drift,
     }
+
+
+@contextlib.contextmanager
+def xr_scene_page(port: int, token: str) -> Iterator[Any]:
+    """Debian chromium with iwer on the daemon's page (``?emulate=1``), the scene loaded and
+    the XR session entered; the page must raise no error while it is used."""
+    from mirrorlimb.transport.web import CLIENT_DIR, HEADLESS_CHROMIUM_ARGS
+
+    chromium = require_executable("chromium")
+    require(
+        (CLIENT_DIR / "node_modules" / "three").is_dir(),
+        "the page's npm packages are not installed (run `npm ci` in webxr_client/)",
+    )
+    from playwright.sync_api import sync_playwright
+
+    errors: list[str] = []
+    with sync_playwright() as p:
+        browser = p.chromium.launch(
+            executable_path=shutil.which(chromium), args=list(HEADLESS_CHROMIUM_ARGS)
+        )
+        pg = browser.new_page(viewport={"width": 800, "height": 450})
+        pg.on("pageerror", lambda e: errors.append(str(e)))
+        pg.goto(f"https://127.0.0.1:{port}/?emulate=1&token={token}")
+        pg.wait_for_selector("body[data-ready='true'][data-role='controller']", timeout=30000)
+        pg.wait_for_selector("body[data-scene-loaded='true']", timeout=60000)
+        pg.click("#enter-xr")
+        pg.wait_for_selector("body[data-in-xr='true']", timeout=30000)
+        yield pg
+        browser.close()
+    assert errors == []

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import base64
 import os
-import shutil
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -17,8 +16,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from mirrorlimb.transport.web import CLIENT_DIR, HEADLESS_CHROMIUM_ARGS
-from support import require, require_executable
+from support import xr_scene_page
 from test_browser_scene import TOKEN, DaemonThread, wait_until
 
 pytestmark = pytest.mark.browser
@@ -35,30 +33,10 @@ def hud_daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[DaemonThrea
 
 @pytest.fixture(scope="module")
 def page(hud_daemon: DaemonThread) -> Iterator[Any]:
-    chromium = require_executable("chromium")
-    require(
-        (CLIENT_DIR / "node_modules" / "three").is_dir(),
-        "the page's npm packages are not installed (run `npm ci` in webxr_client/)",
-    )
-    from playwright.sync_api import sync_playwright
-
     web = hud_daemon.daemon.web
     assert web is not None
-    errors: list[str] = []
-    with sync_playwright() as p:
-        browser = p.chromium.launch(
-            executable_path=shutil.which(chromium), args=list(HEADLESS_CHROMIUM_ARGS)
-        )
-        pg = browser.new_page(viewport={"width": 800, "height": 450})
-        pg.on("pageerror", lambda e: errors.append(str(e)))
-        pg.goto(f"https://127.0.0.1:{web.port}/?emulate=1&token={TOKEN}")
-        pg.wait_for_selector("body[data-ready='true'][data-role='controller']", timeout=30000)
-        pg.wait_for_selector("body[data-scene-loaded='true']", timeout=60000)
-        pg.click("#enter-xr")
-        pg.wait_for_selector("body[data-in-xr='true']", timeout=30000)
+    with xr_scene_page(web.port, TOKEN) as pg:
         yield pg
-        browser.close()
-    assert errors == []
 
 
 def screenshot(page: Any, name: str, points: dict[str, Any] | None = None) -> dict[str, Any]:

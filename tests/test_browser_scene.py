@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import asyncio
 import io
-import shutil
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -23,9 +22,8 @@ import pytest
 
 from mirrorlimb import config
 from mirrorlimb.daemon import Daemon
-from mirrorlimb.transport.web import CLIENT_DIR, HEADLESS_CHROMIUM_ARGS
 from mirrorlimb.wire.frames import robot_to_webxr_position
-from support import loopback_overrides, require, require_executable
+from support import loopback_overrides, xr_scene_page
 
 pytestmark = pytest.mark.browser
 
@@ -89,29 +87,10 @@ def daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[DaemonThread]:
 
 @pytest.fixture(scope="module")
 def page(daemon: DaemonThread) -> Iterator[Any]:
-    chromium = require_executable("chromium")
-    require(
-        (CLIENT_DIR / "node_modules" / "three").is_dir(),
-        "the page's npm packages are not installed (run `npm ci` in webxr_client/)",
-    )
-    from playwright.sync_api import sync_playwright
-
-    assert daemon.daemon.web is not None
-    errors: list[str] = []
-    with sync_playwright() as p:
-        browser = p.chromium.launch(
-            executable_path=shutil.which(chromium), args=list(HEADLESS_CHROMIUM_ARGS)
-        )
-        pg = browser.new_page(viewport={"width": 800, "height": 450})
-        pg.on("pageerror", lambda e: errors.append(str(e)))
-        pg.goto(f"https://127.0.0.1:{daemon.daemon.web.port}/?emulate=1&token={TOKEN}")
-        pg.wait_for_selector("body[data-ready='true'][data-role='controller']", timeout=30000)
-        pg.wait_for_selector("body[data-scene-loaded='true']", timeout=60000)
-        pg.click("#enter-xr")
-        pg.wait_for_selector("body[data-in-xr='true']", timeout=30000)
+    web = daemon.daemon.web
+    assert web is not None
+    with xr_scene_page(web.port, TOKEN) as pg:
         yield pg
-        browser.close()
-    assert errors == []
 
 
 def drawn_ee(page: Any, side: str = "right") -> np.ndarray:

@@ -24,7 +24,6 @@ This module never touches MuJoCo or the control loop's state directly.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import logging
 from collections import deque
 from collections.abc import Callable
@@ -33,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from mirrorlimb.control.feedback import ArmTargets
-from mirrorlimb.transport.scene import ROOM, SceneChannel
+from mirrorlimb.transport.scene import ROOM, SceneChannel, SenderTask
 from mirrorlimb.wire.scene_targets import TargetEncoder
 
 log = logging.getLogger(__name__)
@@ -52,9 +51,11 @@ HUD_RATE_HZ = 5.0
 MAX_QUEUED_HAPTICS = 32
 
 
-class FeedbackChannel:
+class FeedbackChannel(SenderTask):
     """``scene-targets``, ``hud`` and ``haptic`` to ``scene``'s subscribers (see the module
     docstring)."""
+
+    TASK_NAME = "feedback"
 
     def __init__(
         self,
@@ -106,19 +107,6 @@ class FeedbackChannel:
             self._camera_sids.discard(sid)
             await web.sio.leave_room(sid, CAMERA_ROOM)
         await web.sio.emit(EVENT_CAMERA_INFO, {**self.camera_info, "on": on}, to=sid)
-
-    async def start(self) -> None:
-        """Start sending (idempotent); call after the server started."""
-        if self._task is None:
-            self._task = asyncio.create_task(self._sender(), name="feedback")
-
-    async def close(self) -> None:
-        """Stop sending (idempotent)."""
-        task, self._task = self._task, None
-        if task is not None:
-            task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
 
     def queue_haptic(self, side: str, kind: str) -> None:
         """Queue a cue (any thread; rate limiting is the caller's)."""

@@ -44,10 +44,36 @@ ROOM = "scene"
 GLB_MIME = "model/gltf-binary"
 
 
-class SceneChannel:
+class SenderTask:
+    """The life cycle of a channel's one sending task: :meth:`start` after the server started,
+    :meth:`close` to stop; both idempotent. Subclasses define ``_sender`` and ``TASK_NAME``."""
+
+    TASK_NAME = "sender"
+    _task: asyncio.Task[None] | None = None
+
+    async def _sender(self) -> None:
+        raise NotImplementedError
+
+    async def start(self) -> None:
+        """Start sending (idempotent)."""
+        if self._task is None:
+            self._task = asyncio.create_task(self._sender(), name=self.TASK_NAME)
+
+    async def close(self) -> None:
+        """Stop sending (idempotent)."""
+        task, self._task = self._task, None
+        if task is not None:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+
+
+class SceneChannel(SenderTask):
     """GLB route, ``scene-info`` and the ``scene-poses`` stream on ``web`` (see the module
     docstring). ``extra_info`` is merged into ``scene-info`` (``motion_scale``, placement).
     ``wall_ms`` stamps messages (Unix ms, float)."""
+
+    TASK_NAME = "scene-poses"
 
     def __init__(
         self,
@@ -97,19 +123,6 @@ class SceneChannel:
     @property
     def info(self) -> dict[str, Any]:
         return dict(self._info)
-
-    async def start(self) -> None:
-        """Start sending (idempotent); call after the server started."""
-        if self._task is None:
-            self._task = asyncio.create_task(self._sender(), name="scene-poses")
-
-    async def close(self) -> None:
-        """Stop sending (idempotent)."""
-        task, self._task = self._task, None
-        if task is not None:
-            task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
 
     def snapshot(self) -> dict[str, Any]:
         return {
