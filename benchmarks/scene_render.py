@@ -172,7 +172,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             d = dt.daemon
             assert d.web is not None and d.scene is not None
             scene = d.scene
-            url = f"https://127.0.0.1:{d.web.port}/?emulate=1&token={TOKEN}"
+            url = f"https://127.0.0.1:{d.web.port}/?emulate=1&token={TOKEN}{args.page_params}"
             if args.no_antialias:
                 url += "&aa=0"
             with sync_playwright() as p:
@@ -244,6 +244,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--height", type=int, default=540)
     ap.add_argument("--no-antialias", action="store_true")
     ap.add_argument("--client", choices=("browser", "python"), default="browser")
+    ap.add_argument("--page-params", default="", help="appended to the page URL, e.g. &hud=0")
     ap.add_argument("--max-triangles", type=int, default=config.ServerConfig().scene_max_triangles)
     args = ap.parse_args(argv)
     if args.seconds is None:

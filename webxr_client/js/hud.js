@@ -71,6 +71,17 @@ export class Hud {
   onHud(msg) {
     this.state = msg;
     this.lastHudMs = performance.now();
+    // Rates, not counts: the text changes (and the HUD's texture is redrawn and uploaded, a few
+    // ms in a software renderer) only when a rate moves by 5 Hz or the state changes.
+    const now = this.lastHudMs;
+    const frames = (msg.input && msg.input.frames) || 0;
+    const sent = this.sent();
+    if (this._prev && now > this._prev.t) {
+      const dt = (now - this._prev.t) / 1000;
+      this.ackHz = round5((frames - this._prev.frames) / dt);
+      this.sentHz = round5((sent - this._prev.sent) / dt);
+    }
+    this._prev = { t: now, frames, sent };
   }
 
   /** A `scene-poses` message arrived (stream health). */
@@ -117,8 +128,7 @@ export class Hud {
     const rec = r.state === 'recording' ? `● REC ${fmtTime(r.elapsed_s)}` : r.state === 'error' ? 'recording ERROR' : 'not recording';
     out.push([`${rec} · ${r.episodes || 0} episodes`, r.state === 'recording' ? '#f55' : r.state === 'error' ? '#f66' : '#ccc']);
     const inp = s.input || {};
-    const age = inp.age_ms === null || inp.age_ms === undefined ? '-' : `${Math.round(inp.age_ms)} ms`;
-    out.push([`input ${inp.frames || 0} acked (sent ${this.sent()}), age ${age}`, '#ccc']);
+    out.push([`input ${this.ackHz || 0} Hz acked, ${this.sentHz || 0} Hz sent`, '#ccc']);
     if (inp.stale) out.push(['INPUT STALE: no fresh hand/controller data', '#f66']);
     if (stale) out.push(['DAEMON STREAM STALE', '#f66']);
     const task = s.task;
@@ -156,8 +166,13 @@ export class Hud {
   }
 }
 
+function round5(hz) {
+  return Math.max(0, Math.round(hz / 5) * 5);
+}
+
+/** m:ss in 5 s steps (the HUD redraws when its text changes: every second would cost). */
 function fmtTime(sec) {
-  const t = Math.max(0, Math.floor(Number(sec) || 0));
+  const t = 5 * Math.floor(Math.max(0, Number(sec) || 0) / 5);
   return `${Math.floor(t / 60)}:${String(t % 60).padStart(2, '0')}`;
 }
 
