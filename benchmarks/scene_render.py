@@ -32,6 +32,7 @@ import argparse
 import asyncio
 import io
 import json
+import os
 import shutil
 import sys
 import tempfile
@@ -185,8 +186,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 page.wait_for_selector("body[data-scene-loaded='true']", timeout=120000)
                 page.click("#enter-xr")
                 page.wait_for_selector("body[data-in-xr='true']", timeout=30000)
+                reniced = renice_gpu_process(args.gpu_nice)
                 page.evaluate("window.__xrDevice.controllers.right.updateButtonValue('squeeze', 1)")
                 page.evaluate(_MOTION_JS)
+                if args.page_eval:
+                    page.evaluate(args.page_eval)
                 time.sleep(args.warmup)
                 page.evaluate("window.__scene.resetStats()")
                 sent0, bytes0 = scene.sent, scene.bytes_sent
@@ -207,10 +211,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 "bodies": scene.poses.n,
                 "glb_bytes": len(scene.export.glb),
                 "glb_triangles": scene.export.triangles,
+                "gpu_process_nice": args.gpu_nice if reniced else None,
+                "gpu_process_threads_reniced": reniced,
                 "xr_frames": summary["frames"],
                 "xr_frame_rate_hz": round(summary["frames"] / elapsed, 1),
                 "js_ms_per_frame_p50": _r(summary["frame_ms_p50"]),
                 "js_ms_per_frame_p99": _r(summary["frame_ms_p99"]),
+                "js_ms_by_phase_p50": {k: _r(v) for k, v in summary["phase_ms_p50"].items()},
+                "js_ms_by_phase_p99": {k: _r(v) for k, v in summary["phase_ms_p99"].items()},
+                "slowest_frames_ms": [{k: _r(v) for k, v in f.items()} for f in summary["slowest"]],
                 "message_handler_ms_per_frame": _r(
                     summary["message_ms_total"] / max(1, summary["frames"])
                 ),
@@ -230,6 +239,34 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             dt.close()
 
 
+def renice_gpu_process(nice: int) -> int:
+    """Lower the priority of every thread of chromium's GPU process (SwiftShader rasterises
+    on the CPU there) to ``nice``; returns how many threads were changed (0: none found, or
+    ``nice`` is 0).
+
+    On a headset the GPU is a chip of its own; here the software GPU's raster threads take
+    both cores and preempt the page's main thread in the middle of its frame callback, which
+    then counts their work as JavaScript time. At a lower priority they run when the page's
+    JavaScript does not (the frame rate, GPU-bound, barely changes).
+    """
+    if nice <= 0:
+        return 0
+    changed = 0
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            cmdline = (proc / "cmdline").read_bytes()
+            if b"--type=gpu-process" not in cmdline:
+                continue
+            for task in (proc / "task").iterdir():
+                os.setpriority(os.PRIO_PROCESS, int(task.name), nice)
+                changed += 1
+        except (OSError, ValueError):
+            continue
+    return changed
+
+
 def _r(v: float | None) -> float | None:
     return None if v is None else round(float(v), 2)
 
@@ -244,6 +281,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--height", type=int, default=540)
     ap.add_argument("--no-antialias", action="store_true")
     ap.add_argument("--client", choices=("browser", "python"), default="browser")
+    ap.add_argument(
+        "--gpu-nice",
+        type=int,
+        default=10,
+        help="nice value for chromium's GPU process threads (0: leave them as they are)",
+    )
+    ap.add_argument(
+        "--page-eval",
+        default="",
+        help="JavaScript run in the page once in XR (experiments, e.g. "
+        "'window.__scene.content.visible = false')",
+    )
     ap.add_argument("--page-params", default="", help="appended to the page URL, e.g. &hud=0")
     ap.add_argument("--max-triangles", type=int, default=config.ServerConfig().scene_max_triangles)
     args = ap.parse_args(argv)

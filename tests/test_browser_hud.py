@@ -1,8 +1,8 @@
 """Feedback in the headset: chromium + iwer against a real daemon (TLS, Socket.IO, the control
 loop, MuJoCo; the Panda, see test_browser_scene.py): the ghost wrist at a target out of reach,
 read back from the real renderer; the HUD's recording state after ``POST /api/record/start``;
-a haptic pulse requested on engage. Screenshots of the emulated headset's frame go to
-``$MIRRORLIMB_SCREENSHOTS`` when set."""
+a haptic pulse requested on engage; the camera panel showing the robot camera's JPEG frames.
+Screenshots of the emulated headset's frame go to ``$MIRRORLIMB_SCREENSHOTS`` when set."""
 
 from __future__ import annotations
 
@@ -26,7 +26,11 @@ RIGHT = "window.__xrDevice.controllers.right"
 
 @pytest.fixture(scope="module")
 def hud_daemon(tmp_path_factory: pytest.TempPathFactory) -> Iterator[DaemonThread]:
-    dt = DaemonThread(tmp_path_factory.mktemp("hud-rec"))
+    # the Panda's overview camera (it has no head camera) feeds the camera panel
+    dt = DaemonThread(
+        tmp_path_factory.mktemp("hud-rec"),
+        **{"record.camera_rate_hz": 15.0, "record.cameras": ["overview"]},
+    )
     yield dt
     dt.close()
 
@@ -131,3 +135,35 @@ def test_ghost_hud_and_haptics(page: Any, hud_daemon: DaemonThread) -> None:
         if d.recorder.recording:
             hud_daemon.call(d._api_record("stop"))
     wait_until(lambda: not hud_daemon.status()["engaged"].get("right"))
+
+
+PANEL_CENTRE = """(() => {
+  const m = window.__scene.scene.getObjectByName('camera-panel');
+  m.updateWorldMatrix(true, false);
+  const e = m.matrixWorld.elements;
+  return [e[12], e[13], e[14]];
+})()"""
+
+
+def test_the_camera_panel_shows_the_robot_camera(page: Any, hud_daemon: DaemonThread) -> None:
+    panel = "window.__scene.scene.getObjectByName('camera-panel')"
+    assert page.evaluate("document.body.dataset.cameraPanel") == "off"
+    assert not page.evaluate(f"{panel}.parent.visible")
+    page.evaluate("document.getElementById('camera-panel').click()")  # the page's toggle
+    assert page.evaluate("document.body.dataset.cameraPanel") == "on"
+    wait_until(lambda: int(page.evaluate("document.body.dataset.cameraFrames || '0'")) >= 5)
+    assert hud_daemon.status()["feedback"]["camera_viewers"] == 1
+    assert page.evaluate("document.body.dataset.cameraName") == "overview"
+    assert page.evaluate(f"{panel}.parent.visible")
+    centre = page.evaluate(PANEL_CENTRE)
+    on = screenshot(page, "camera-panel", {"panel": centre})["at"]["panel"]
+    page.evaluate("document.getElementById('camera-panel').click()")
+    wait_until(lambda: hud_daemon.status()["feedback"]["camera_viewers"] == 0)
+    assert not page.evaluate(f"{panel}.parent.visible")
+    off = screenshot(page, "camera-panel-off", {"panel": centre})["at"]["panel"]
+    assert on["inside"] and off["inside"]
+    # drawn over the scene: the panel's pixel is the image's, not what is behind the panel,
+    # and not the blank panel's grey (34, 34, 34) either
+    assert on["rgba"][3] == 255
+    assert on["rgba"] != off["rgba"]
+    assert max(abs(c - 34) for c in on["rgba"][:3]) > 10

@@ -44,18 +44,15 @@ def wait_until(cond: Callable[[], Any], timeout_s: float = 30.0) -> Any:
 class DaemonThread:
     """The real daemon with its own event loop in a thread (the browser is driven sync)."""
 
-    def __init__(self, record_dir: Path) -> None:
-        cfg = config.load(
-            overrides=loopback_overrides(
-                record_dir,
-                **{
-                    "robot": "panda",
-                    "server.token": TOKEN,
-                    "teleop.motion_scale": MOTION_SCALE,
-                    "record.camera_rate_hz": 0.0,
-                },
-            )
-        )
+    def __init__(self, record_dir: Path, **overrides: Any) -> None:
+        settings: dict[str, Any] = {
+            "robot": "panda",
+            "server.token": TOKEN,
+            "teleop.motion_scale": MOTION_SCALE,
+            "record.camera_rate_hz": 0.0,
+        }
+        settings.update(overrides)
+        cfg = config.load(overrides=loopback_overrides(record_dir, **settings))
         self.loop = asyncio.new_event_loop()
         self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)
         self.thread.start()

@@ -287,6 +287,18 @@ async def test_hud_haptic_and_targets_events(daemon: Daemon, tmp_path: Path) -> 
             assert rec["state"] == "recording"
             assert got["other"] == []  # not subscribed: nothing
             assert daemon.status()["feedback"]["sent"]["haptic"] == 2
+            # the robot's fingers touch an object (the can held between them, in the real
+            # physics): a contact cue, once per onset
+            await asyncio.sleep(HAPTIC_MIN_INTERVAL_NS / 1e9)
+            sim = daemon.pipeline.sim
+            for _ in range(50):
+                with daemon.control.lock:  # between ticks
+                    sim.set_object_poses({"can": (sim.site_position("right_tcp"), [0, 0, 0, 1])})
+                if len(got["haptic"]) >= 3:
+                    break
+                await asyncio.sleep(0.01)
+            await _until(lambda: len(got["haptic"]) >= 3)
+            assert got["haptic"][2] == {"side": "right", "kind": "contact"}
         finally:
             if feeder is not None:
                 feeder.cancel()

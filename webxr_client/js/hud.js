@@ -49,6 +49,8 @@ export class Hud {
     this.lines = [];
     this.redraws = 0;
     this._key = '';
+    this._dirty = true; // a `hud` message came since the text was last built
+    this._wasStale = null;
     this._lastPulse = { left: -Infinity, right: -Infinity };
     this.canvas = document.createElement('canvas');
     this.canvas.width = W;
@@ -70,6 +72,7 @@ export class Hud {
   /** A `hud` event from the daemon. */
   onHud(msg) {
     this.state = msg;
+    this._dirty = true;
     this.lastHudMs = performance.now();
     // Rates, not counts: the text changes (and the HUD's texture is redrawn and uploaded, a few
     // ms in a software renderer) only when a rate moves by 5 Hz or the state changes.
@@ -105,7 +108,14 @@ export class Hud {
     this.group.position.copy(_p);
     this.group.quaternion.copy(_q);
     this.group.visible = this.enabled;
-    const lines = this._lines(performance.now());
+    // The text is rebuilt only when a `hud` message came or the stream's health flipped:
+    // nothing is allocated on the other frames (garbage collection pauses land in frames).
+    const now = performance.now();
+    const stale = this._stale(now);
+    if (!this._dirty && stale === this._wasStale) return;
+    this._dirty = false;
+    this._wasStale = stale;
+    const lines = this._lines(now);
     const key = lines.map((l) => l[0]).join('\n');
     if (key !== this._key) {
       this._key = key;
@@ -114,11 +124,15 @@ export class Hud {
     }
   }
 
+  _stale(now) {
+    return !this.lastHudMs || now - this.lastHudMs > STALE_MS
+      || !this.lastPosesMs || now - this.lastPosesMs > STALE_MS;
+  }
+
   _lines(now) {
     const s = this.state;
     const out = [];
-    const stale = !this.lastHudMs || now - this.lastHudMs > STALE_MS
-      || !this.lastPosesMs || now - this.lastPosesMs > STALE_MS;
+    const stale = this._stale(now);
     if (!s) return [['waiting for the daemon…', '#fc6']];
     for (const [side, a] of Object.entries(s.arms || {})) {
       const reach = a.engaged && !a.reachable ? ' · OUT OF REACH' : '';

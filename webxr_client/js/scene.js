@@ -27,6 +27,7 @@ const SIDES = ['left', 'right'];
 // xr-standard button indices of the re-place chord: A + B on the right controller.
 const CHORD = { side: 'right', buttons: [4, 5] };
 const STATS_N = 4096;
+const PHASES = ['input', 'apply', 'overlays', 'render'];
 // the ghost wrist at a target the arm cannot reach (robot frame, m; drawn over everything)
 const GHOST_COLOR = 0xff33cc;
 const GHOST_RADIUS_M = 0.05;
@@ -171,6 +172,8 @@ export class SceneView {
     this.stats = {
       frames: 0,
       frameMs: new Float64Array(STATS_N),
+      // per phase of the frame (input, poses+placement, overlays, render), for the breakdown
+      phaseMs: PHASES.map(() => new Float64Array(STATS_N)),
       latencyMs: new Float64Array(STATS_N),
       messages: 0,
       applied: 0,
@@ -547,19 +550,28 @@ export class SceneView {
     if (!frame) return;
     const t0 = performance.now();
     if (this.onFrame) this.onFrame(t, frame);
+    const t1 = performance.now();
     if (this.loaded && this.refSpace) {
       this._applyPending();
       this._chord(frame);
       if (this._placeRequest && this._place(frame, this._placeRequest)) this._placeRequest = null;
       this._applyTargets();
     }
+    const t2 = performance.now();
     if (this.refSpace) for (const o of this.overlays) o.update(frame, this.refSpace);
+    const t3 = performance.now();
     this.renderer.render(this.scene, this.renderer.xr.getCamera());
+    const t4 = performance.now();
     if (this._readback) this._doReadback();
     const st = this.stats;
     st.calls = this.renderer.info.render.calls;
     st.triangles = this.renderer.info.render.triangles;
-    st.frameMs[st.frames % STATS_N] = performance.now() - t0;
+    const k = st.frames % STATS_N;
+    st.frameMs[k] = t4 - t0;
+    st.phaseMs[0][k] = t1 - t0;
+    st.phaseMs[1][k] = t2 - t1;
+    st.phaseMs[2][k] = t3 - t2;
+    st.phaseMs[3][k] = t4 - t3;
     st.frames += 1;
   }
 
@@ -652,6 +664,10 @@ export class SceneView {
       triangles: st.triangles,
       frame_ms_p50: pct(st.frameMs, st.frames, 0.5),
       frame_ms_p99: pct(st.frameMs, st.frames, 0.99),
+      phase_ms_p50: Object.fromEntries(PHASES.map((n, i) => [n, pct(st.phaseMs[i], st.frames, 0.5)])),
+      phase_ms_p99: Object.fromEntries(PHASES.map((n, i) => [n, pct(st.phaseMs[i], st.frames, 0.99)])),
+      // the slowest frames, each as its phases (where a p99 comes from)
+      slowest: slowest(st, 5),
       latency_ms_p50: pct(st.latencyMs, st.messages, 0.5),
       latency_ms_p99: pct(st.latencyMs, st.messages, 0.99),
       message_ms_total: st.messageMs,
@@ -666,4 +682,10 @@ export class SceneView {
     this.stats.applied = 0;
     this.stats.messageMs = 0;
   }
+}
+
+function slowest(st, n) {
+  const count = Math.min(st.frames, STATS_N);
+  const idx = Array.from({ length: count }, (_, i) => i).sort((a, b) => st.frameMs[b] - st.frameMs[a]);
+  return idx.slice(0, n).map((i) => Object.fromEntries([['total', st.frameMs[i]], ...PHASES.map((p, j) => [p, st.phaseMs[j][i]])]));
 }
