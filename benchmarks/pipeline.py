@@ -86,6 +86,7 @@ import numpy as np
 
 TOKEN = "bench-pipeline-token-0123"
 RATE_HZ = 100.0
+ON_INPUT = True  # control.on_input (--no-on-input: commands on the tick grid only)
 P0_WEBXR_M = {"right": np.array([0.2, 1.0, -0.3]), "left": np.array([-0.2, 1.0, -0.3])}
 HAND_WRIST_M = {"left": np.array([0.35, 0.20, 0.95]), "right": np.array([0.35, -0.20, 0.95])}
 LOOP_RAD_S = 2.0 * np.pi / 1.5  # the wrists' loop: one every 1.5 s
@@ -93,7 +94,7 @@ GRASP_RAD_S = 2.0 * np.pi / 3.0  # the hands open and close every 3 s
 PERIOD_S = 3.0  # the operator's motion repeats every 3 s; windows span whole periods
 TARGETS = {
     "tick_excl_physics_p99_ms_max": 2.0,
-    "input_to_command_p99_ms_max": 12.0,
+    "input_to_command_p99_ms_max": 3.0,
     "real_time_factor_min": 1.0,
 }
 
@@ -190,6 +191,9 @@ class Probe:
         self.i2c_pipeline_ns: list[int] = []
         self.i2c_applied_ns: list[int] = []
         self.grid_to_command_ns: list[int] = []
+        self.input_steps = 0  # control steps on input arrival
+        self.input_step_ns: list[int] = []
+        self.i2c_on_input_ns: list[int] = []  # input-to-command of those steps alone
         self.lateness_ns: list[int] = []
         self.ik_solve_ns: list[int] = []
         self.cpu_ns: list[int] = []
@@ -237,8 +241,17 @@ class Probe:
             inner_set_command(q_cmd_rad)
             self._applied_ns = time.monotonic_ns()  # the receive times' clock
 
+        inner_step_hook: Callable[[Any], None] | None = d.control._after_input_step
+
+        def step_hook(info: Any) -> None:
+            if inner_step_hook is not None:
+                inner_step_hook(info)
+            if self.active:
+                self._collect_input_step(info)
+
         d.pipeline.tick = tick
         d.control._after_tick = hook
+        d.control._after_input_step = step_hook
         d.pipeline.sim.set_command = set_command
 
     def _rq_wait_ns(self) -> int:
@@ -269,8 +282,22 @@ class Probe:
             self.i2c_applied_ns.append(self._applied_ns - info.input_recv_ns)
             self.grid_to_command_ns.append(self._applied_ns - info.t_ns)
 
+    def _collect_input_step(self, info: Any) -> None:
+        """A control step on input arrival (``Pipeline.react``; ``control.on_input``)."""
+        self.input_steps += 1
+        self.input_step_ns.append(self.d.control.input_step_ns[-1])
+        if info.ik is not None:
+            self.ik_solve_ns.append(info.stage_ns["ik"])
+        i2c = info.input_to_command_ns
+        if i2c is not None:
+            self.i2c_pipeline_ns.append(i2c)
+            self.i2c_applied_ns.append(self._applied_ns - info.input_recv_ns)
+            self.i2c_on_input_ns.append(self._applied_ns - info.input_recv_ns)
+
     def reset(self) -> None:
+        self.input_steps = 0
         for lst in (
+            self.input_step_ns, self.i2c_on_input_ns,
             self.tick_ns, self.i2c_pipeline_ns, self.i2c_applied_ns, self.grid_to_command_ns,
             self.lateness_ns,
             self.ik_solve_ns, self.cpu_ns, self.rq_wait_ns, self.blocked_ns,
@@ -420,7 +447,11 @@ async def _window(d: Any, probe: Probe, duration_s: float) -> dict[str, Any]:
             "blocked_gil_or_lock": _ms(probe.blocked_ns),
         },
         "tick_start_lateness_ms": _ms(probe.lateness_ns),
+        "input_steps": probe.input_steps,
+        "input_steps_per_s": round(probe.input_steps / wall, 1),
+        "input_step_ms": _ms(probe.input_step_ns),
         "input_to_command_ms": _ms(probe.i2c_applied_ns),
+        "input_to_command_on_input_ms": _ms(probe.i2c_on_input_ns),
         "input_to_command_pipeline_ms": _ms(probe.i2c_pipeline_ns),
         "grid_to_command_ms": _ms(probe.grid_to_command_ns),
         "real_time_factor": round((sim1 - sim0) / wall, 4),
@@ -506,6 +537,7 @@ async def run_phase(
             "teleop.mode_right": mode,
             # cameras render on a CPU-only machine's cores: measured apart (benchmarks/cameras.py)
             "record.camera_rate_hz": 0.0,
+            "control.on_input": ON_INPUT,
         }
     )
     d = Daemon(cfg, robot=robot, out=io.StringIO())
@@ -585,6 +617,7 @@ def _summary(phases: dict[str, Any]) -> dict[str, Any]:
         "physics_p99_ms": worst(("stage_ms", "physics", "p99")),
         "input_to_command_p50_ms": worst(("input_to_command_ms", "p50")),
         "input_to_command_p99_ms": worst(("input_to_command_ms", "p99")),
+        "input_steps_per_s_min": worst(("input_steps_per_s",), min),
         "real_time_factor_min": worst(("real_time_factor",), min),
         "overruns": int(worst(("overruns",), sum)),
         "loop_lag_p99_ms": worst(("loop_lag_ms", "p99")),
@@ -700,6 +733,7 @@ async def main_async(quick: bool, robot_name: str, profile: bool = False) -> dic
         "robot": robot_name,
         "commit": _commit(),
         "rate_hz": RATE_HZ,
+        "on_input": ON_INPUT,
         "offline_reference_hand": reference,
         "machine": {
             "cpus": os.cpu_count(),
@@ -719,6 +753,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--profile", action="store_true", help="cProfile the control thread (to stderr)"
     )
+    ap.add_argument(
+        "--no-on-input",
+        action="store_true",
+        help="control.on_input = false: commands on the tick grid only (the before figure)",
+    )
     ap.add_argument("--client", nargs=5, metavar=("MODE", "PORT", "UDP", "CA", "SECONDS"),
                     help=argparse.SUPPRESS)  # fmt: skip
     args = ap.parse_args(argv)
@@ -726,6 +765,8 @@ def main(argv: list[str] | None = None) -> int:
         mode, port, udp_port, cafile, secs = args.client
         asyncio.run(_client(mode, int(port), int(udp_port), cafile, float(secs)))
         return 0
+    global ON_INPUT
+    ON_INPUT = not args.no_on_input
     result = asyncio.run(main_async(args.quick, args.robot, args.profile))
     print(json.dumps(result, indent=1))
     return 0

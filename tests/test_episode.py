@@ -113,7 +113,7 @@ def test_every_topic_present_and_valid_against_its_schema(episode: Path) -> None
         seen[topic] += 1
     expected = {
         "/input/raw", "/input/handle", "/input/hand", "/gate", "/target/left", "/target/right",
-        "/ik", "/command/joints",
+        "/ik", "/command/joints", "/command/input",
         "/state/joints", "/tf", "/metrics", "/task",
     }  # fmt: skip
     assert expected <= set(seen), sorted(seen)
@@ -139,6 +139,8 @@ def test_metadata_names_robot_config_version_and_initial_state(episode: Path) ->
 def test_replay_check_passes_and_is_deterministic(episode: Path, tmp_path: Path) -> None:
     a = replay(episode, check=True, out=tmp_path / "a.mcap")
     assert a.ok and a.ticks > 300 and a.max_abs_diff_rad <= 1e-9, a.to_dict()
+    # commands on input arrival (control.on_input): most fresh input went through them
+    assert a.input_steps > a.ticks / 4, a.to_dict()
     replay(episode, out=tmp_path / "b.mcap")
 
     def commands(p: Path) -> list[list[float]]:

@@ -132,6 +132,10 @@ def _one_of_each(t_ns: int) -> list[tuple[str, Any, dict[str, Any]]]:
             },
         ),
         ("/command/joints", {"position": [0.1, 0.2], "velocity": [0.0, 0.0]}),
+        (
+            "/command/input",
+            {"position": [0.1, 0.2], "tick": 7, "substep": 2, "substeps": 5, "ingest_count": 9},
+        ),
         ("/state/joints", {"names": ["j1", "j2"], "position": [0.1, 0.2], "velocity": [0, 1]}),
         ("/tf", ms.frame_transforms(t_ns, [("world", "pelvis", (0, 0, 0.8), (0, 0, 0, 1))])),
         ("/metrics", {"tick_duration_ms": 0.9, "input_to_command_ms": 12.5, "ticks": 3}),

@@ -130,6 +130,11 @@ class ControlConfig:
     stale_timeout_ms: float = _f(
         150.0, lo=10.0, hi=5000.0, doc="an input stream older than this holds the robot"
     )
+    on_input: bool = _f(
+        True,
+        doc="commands on input arrival: a fresh sample is taken through the control stages "
+        "as soon as it arrives, physics keeps its fixed step (false: only on the tick grid)",
+    )
     thread_priority: str = _f(
         "auto",
         choices=("auto", "realtime", "normal"),

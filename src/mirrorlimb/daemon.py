@@ -93,6 +93,8 @@ class ControlLoop:
         after_tick: Callable[[TickInfo], None] | None = None,
         thread_priority: str = "normal",
         realtime_priority: int = 10,
+        on_input: bool = True,
+        after_input_step: Callable[[TickInfo], None] | None = None,
     ) -> None:
         self.pipeline = pipeline
         self.thread_priority = thread_priority
@@ -117,6 +119,13 @@ class ControlLoop:
         self.start_ns = 0
         self.last_tick_ns = 0
         self._after_tick = after_tick
+        self._after_input_step = after_input_step
+        # commands on input arrival: the hub wakes the loop, which runs Pipeline.react
+        self.on_input = on_input
+        self._wake = threading.Event()
+        self.input_steps = 0
+        self.input_step_ns: deque[int] = deque(maxlen=window)
+        self.input_to_command_ns: deque[int] = deque(maxlen=window)
         self.lock = threading.Lock()  # held during a tick; status readers may take it briefly
         self._error_log = RateLimitedLog(log)
 
@@ -135,6 +144,7 @@ class ControlLoop:
     def stop(self, timeout_s: float = 5.0) -> None:
         """Stop after the current tick (idempotent)."""
         self._stop.set()
+        self._wake.set()
         priority.join(self._thread, timeout_s)
 
     @property
@@ -163,14 +173,22 @@ class ControlLoop:
         finally:
             self.pacer.stopped()  # however the loop ends, nobody waits on its ticks any more
 
+    def wake(self) -> None:
+        """A sample arrived (the input hub calls this): run a control step on it now."""
+        self._wake.set()
+
     def _loop(self) -> None:
         clock = self._clock_ns
         period = self.period_ns
+        wake = self._wake
         self.start_ns = next_ns = clock()
         while not self._stop.is_set():
             now = clock()
             if now < next_ns:
-                self._stop.wait((next_ns - now) / NS)
+                if wake.wait((next_ns - now) / NS):
+                    wake.clear()  # before the step's snapshot: a later sample wakes again
+                    if self.on_input and not self._stop.is_set():
+                        self._input_step(next_ns)
                 continue
             behind = now - next_ns
             if behind > period:
@@ -212,8 +230,43 @@ class ControlLoop:
             if self._pace:
                 self.pacer.tick_finished(next_ns)
 
+    def _input_step(self, next_ns: int) -> None:
+        """A control step on input arrival between ticks (``Pipeline.react``)."""
+        clock = self._clock_ns
+        t0 = time.perf_counter_ns()
+        if self._pace:
+            self.pacer.tick_started()
+        try:
+            with self.lock:
+                now = clock()
+                info = self.pipeline.react(now, started_ns=now)
+        except Exception:  # as a failed tick: hold and report
+            self.errors += 1
+            if self.errors == 1:
+                log.exception("control step on input failed; the robot holds")
+            else:
+                self._error_log.warning(
+                    "tick", clock(), "control step failed again (%d failures)", self.errors
+                )
+            info = None
+        finally:
+            if self._pace:
+                self.pacer.tick_finished(next_ns)
+        if info is not None:
+            self.input_steps += 1
+            self.input_step_ns.append(time.perf_counter_ns() - t0)
+            if info.input_to_command_ns is not None:
+                self.input_to_command_ns.append(info.input_to_command_ns)
+            if self._after_input_step is not None:
+                try:
+                    self._after_input_step(info)
+                except Exception:
+                    log.exception("after-input-step hook failed")
+
     def snapshot(self, now_ns: int) -> dict[str, Any]:
         d = np.array(self.durations_ns, dtype=np.float64) / 1e6
+        s = np.array(self.input_step_ns, dtype=np.float64) / 1e6
+        i2c = np.array(self.input_to_command_ns, dtype=np.float64) / 1e6
         elapsed = (now_ns - self.start_ns) / NS if self.start_ns else 0.0
         return {
             "rate_hz": round(self.ticks / elapsed, 2) if elapsed > 0 else 0.0,
@@ -230,6 +283,12 @@ class ControlLoop:
                 s: round(_pct(np.array(v, dtype=np.float64) / 1e6, 99), 3)
                 for s, v in self.stage_ns.items()
             },
+            "on_input": self.on_input,
+            "input_steps": self.input_steps,
+            "input_step_ms_p50": round(_pct(s, 50), 3),
+            "input_step_ms_p99": round(_pct(s, 99), 3),
+            "input_to_command_ms_p50": round(_pct(i2c, 50), 3) if i2c.size else None,
+            "input_to_command_ms_p99": round(_pct(i2c, 99), 3) if i2c.size else None,
         }
 
 
@@ -277,7 +336,10 @@ class Daemon:
             after_tick=self._after_tick,
             thread_priority=cfg.control.thread_priority,
             realtime_priority=cfg.control.realtime_priority,
+            on_input=cfg.control.on_input,
         )
+        if cfg.control.on_input:
+            self.hub.set_notify(self.control.wake)
         self.recorder.pacer = self.control.pacer
         self.web: WebServer | None = None
         self.scene: SceneChannel | None = None

@@ -40,6 +40,7 @@ from mirrorlimb.control.records import (
     CommandRecord,
     GateRecord,
     IkRecord,
+    InputCommandRecord,
     MetricsRecord,
     StateRecord,
     TargetRecord,
@@ -90,6 +91,7 @@ class TickInfo:
     nonfinite_blocked: int = 0
     engage: dict[str, bool] = field(default_factory=dict)
     reset_seed: int | None = None  # a scene reset applied at the start of this tick
+    substep: int = 0  # a step on input arrival: the physics substep its command took effect at
     task_event: str | None = None  # the task monitor's event this tick (lifted, success, ...)
 
 
@@ -158,6 +160,7 @@ class Pipeline:
         self._step_max = v_max * self.period_s
         self._neg_step_max = -self._step_max
         self._step_buf = np.empty(n)
+        self._lim_buf = np.empty(n)
         self._home_step = cfg.teleop.home_speed_rad_s * self.period_s
         self.arms: dict[str, _Arm] = {}
         for spec in robot.arms:
@@ -184,7 +187,15 @@ class Pipeline:
         self._reachable: dict[str, bool] = {}
         self._targets: dict[str, ArmTarget | None] = {}
         self.info = TickInfo()
+        self.input_info = TickInfo()  # what the last step on input arrival did (react)
         self.ticks = 0
+        self.input_steps = 0
+        # physics runs lazily: substeps of the period the last tick opened already run (None:
+        # no period open, before the first tick)
+        self._period_done: int | None = None
+        self._period_start_ns = 0
+        self._substep_ns = max(1, self.period_ns // self.n_substeps)
+        self._last_command_ns: int | None = None
         self.sim.reset(self.q_cmd)
         # the scene: objects, the task and its layout (drawn from a seed)
         self._obj_poses = self.sim.object_poses()
@@ -294,6 +305,10 @@ class Pipeline:
             "q_des": self.q_des.tolist(),
             **self.sim.state(),
             "ingest_count": self.hub.ingest_count,
+            # the open period's physics already run, and when the last command was computed
+            # (how far the next one may move the joints)
+            "period_substeps_done": self._period_done,
+            "last_command_ns": self._last_command_ns,
         }
 
     def restore(self, state: dict[str, Any], scene: dict[str, Any] | None = None) -> None:
@@ -302,6 +317,12 @@ class Pipeline:
         self.q_cmd[:] = state["q_cmd"]
         self.q_des[:] = state["q_des"]
         self.sim.restore(state)
+        done = state.get("period_substeps_done")
+        self._period_done = None if done is None else int(done)
+        last = state.get("last_command_ns")
+        self._last_command_ns = None if last is None else int(last)
+        for arm in self.arms.values():
+            arm.teleop.restore_last_step(self._last_command_ns)
         if scene is not None:
             self.scene_seed = scene.get("seed")
         poses = self.sim.object_poses(self._obj_poses)
@@ -315,19 +336,29 @@ class Pipeline:
     def tick(self, t_ns: int, started_ns: int | None = None) -> TickInfo:
         """Run one control tick at time ``t_ns``; returns the (reused) :class:`TickInfo`.
 
+        In order: the physics of the period the last tick opened (its substeps not yet run by
+        :meth:`react`) and the task monitor, so the simulation stands at ``t_ns``; resets and
+        engage requests; the control stages on the newest input; a new period opens (its
+        physics runs lazily, up to the next input step or tick); the tick's topics.
+
         ``started_ns`` (same clock) is when the tick really began, if later than scheduled;
         it only feeds the input-to-command latency metric, never a decision.
         """
         info = self.info
-        info.t_ns = t_ns
-        info.index = self.ticks
-        info.events.clear()
-        info.ik = None
-        info.input_to_command_ns = None
-        info.input_recv_ns = None
-        info.engage.clear()
+        self._begin(info, t_ns)
         info.reset_seed = None
         info.task_event = None
+        stage = info.stage_ns
+        t0 = time.perf_counter_ns()
+        if self._period_done is not None:
+            self._advance(self.n_substeps)
+            if self.task is not None:
+                self.sim.object_poses(self._obj_poses)
+                info.task_event = self.task.step(
+                    int(self.sim.data.time * 1e9), self._obj_poses, self.sim.object_speeds()
+                )
+        t1 = time.perf_counter_ns()
+        stage["physics"] = t1 - t0
         while self._reset_requests:
             seed = self._reset_requests.popleft()
             self._apply_reset(seed)
@@ -336,10 +367,113 @@ class Pipeline:
             arm_name, on = self._engage_requests.popleft()
             self.arms[arm_name].teleop.request_engage(on)
             info.engage[arm_name] = on
-        stage = info.stage_ns
-        t0 = time.perf_counter_ns()
+        t2 = time.perf_counter_ns()
+        self.hub.snapshot_slots(self._snap)
+        self._control(info, t_ns, t_ns if started_ns is None else started_ns, t2)
+        self._period_done = 0
+        self._period_start_ns = t_ns
+        t7 = time.perf_counter_ns()
+        # 6. recording
+        rec = self.recorder
+        if rec is not None and rec.recording:
+            self._record(rec, t_ns, info)
+        stage["record"] = time.perf_counter_ns() - t7
+        self._emit_events(info)
+        self.ticks += 1
+        return info
+
+    def react(
+        self,
+        t_ns: int,
+        started_ns: int | None = None,
+        *,
+        substep: int | None = None,
+        force: bool = False,
+    ) -> TickInfo | None:
+        """A control step on input arrival, between ticks (the control loop calls it when the
+        hub takes in a sample): the physics of the open period up to the substep ``t_ns``
+        falls in, then the control stages on the newest input; the command takes effect from
+        that substep. Returns the (reused) :attr:`input_info`, or None when nothing was done:
+        no period is open, ``t_ns`` is past the period (the tick is due and takes the input),
+        or no arm has a fresh sample (unless ``force``). Replay passes the recorded
+        ``substep`` and ``force``.
+
+        Each step is recorded (``/command/input``: the command, the substep it took effect at,
+        the ingest count it saw), with the input it took in, its gate decisions, targets and
+        IK, so replay reproduces it exactly.
+        """
+        if self._period_done is None:
+            return None
+        if substep is None:
+            substep = max(0, (t_ns - self._period_start_ns) // self._substep_ns)
+            if substep >= self.n_substeps:
+                return None
         snap = self._snap
         self.hub.snapshot_slots(snap)
+        if not force and not self._any_fresh(snap):
+            return None
+        info = self.input_info
+        self._begin(info, t_ns)
+        t0 = time.perf_counter_ns()
+        self._advance(max(int(substep), self._period_done))
+        t1 = time.perf_counter_ns()
+        info.stage_ns["physics"] = t1 - t0
+        info.substep = self._period_done
+        self._control(info, t_ns, t_ns if started_ns is None else started_ns, t1)
+        t7 = time.perf_counter_ns()
+        rec = self.recorder
+        if rec is not None and rec.recording:
+            self._record_input_step(rec, t_ns, info)
+        info.stage_ns["record"] = time.perf_counter_ns() - t7
+        self._emit_events(info)
+        self.input_steps += 1
+        return info
+
+    def finish_period(self) -> None:
+        """Run the open period's remaining physics now (offline users that read the
+        simulation right after a tick: it then stands one period on, as the next tick would
+        leave it); the next tick then runs none."""
+        if self._period_done is not None:
+            self._advance(self.n_substeps)
+
+    def _begin(self, info: TickInfo, t_ns: int) -> None:
+        info.t_ns = t_ns
+        info.index = self.ticks
+        info.events.clear()
+        info.ik = None
+        info.input_to_command_ns = None
+        info.input_recv_ns = None
+        info.engage.clear()
+
+    def _advance(self, substep: int) -> None:
+        """Physics of the open period up to ``substep`` (of ``n_substeps``)."""
+        done = self._period_done
+        if done is None or substep <= done:
+            return
+        self.sim.step(substep - done)
+        self._period_done = substep
+
+    def _any_fresh(self, snap: SlotSnapshot) -> bool:
+        """Whether some arm has a sample it has not taken yet."""
+        for side, arm in self.arms.items():
+            h = snap.handle.get(side)
+            if h is not None and h[0] != arm.seen_handle and h[1] is not None:
+                return True
+            g = snap.hand.get(side)
+            if g is not None and g[0] != arm.seen_hand and g[1] is not None:
+                return True
+        return False
+
+    def _emit_events(self, info: TickInfo) -> None:
+        if self.on_event is not None:
+            for ev in info.events:
+                self.on_event(ev)
+
+    def _control(self, info: TickInfo, t_ns: int, started_ns: int, t0: int) -> None:
+        """Teleop -> gate -> IK -> retarget -> safety -> the actuator command, on the hub
+        snapshot just taken (``t0``: perf counter when the step began)."""
+        stage = info.stage_ns
+        snap = self._snap
         info.ingest_count = snap.ingest_count
         newest_recv: int | None = None
 
@@ -413,43 +547,27 @@ class Pipeline:
             owner = self.arms.get(side)
             if owner is not None:
                 self._step_hand(t_ns, h, owner.teleop.intent, info)
-        t5 = time.perf_counter_ns()
-        stage["retarget"] = t5 - t4
 
-        # 5. move home, safety, physics
+        # 5. move home, safety: how far joints may move is the time since the last command
+        # (a whole period, or less after a step on input arrival)
+        last = self._last_command_ns
+        self._last_command_ns = t_ns
+        full = last is None or t_ns - last >= self.period_ns
+        frac = 1.0 if full else max(0, t_ns - last) / self.period_ns  # type: ignore[operator]
         for arm in self.arms.values():
             if arm.teleop.intent.home and not arm.teleop.intent.engaged:
                 d = self.robot.q_home_rad[arm.idx] - self.q_des[arm.idx]
-                self.q_des[arm.idx] += np.clip(d, -self._home_step, self._home_step)
-        self._apply_command(info)
+                home_step = self._home_step if full else self._home_step * frac
+                self.q_des[arm.idx] += np.clip(d, -home_step, home_step)
+        self._apply_command(info, full, frac)
         t6 = time.perf_counter_ns()
         if newest_recv is not None:
-            # receive -> command applied, on the input's clock: when the tick really started
+            # receive -> command applied, on the input's clock: when the step really started
             # (the control loop passes it; replay runs on the scheduled time) plus its work
-            start = t_ns if started_ns is None else started_ns
-            info.input_to_command_ns = start + (t6 - t0) - newest_recv
+            info.input_to_command_ns = started_ns + (t6 - t0) - newest_recv
             info.input_recv_ns = newest_recv
-        self.sim.step(self.n_substeps)
-        if self.task is not None:
-            self.sim.object_poses(self._obj_poses)
-            info.task_event = self.task.step(
-                int(self.sim.data.time * 1e9), self._obj_poses, self.sim.object_speeds()
-            )
-        t7 = time.perf_counter_ns()
-        stage["physics"] = t7 - t6
         # the command application is part of "gate" safety work; count it with retarget
-        stage["retarget"] += t6 - t5
-
-        # 6. recording
-        rec = self.recorder
-        if rec is not None and rec.recording:
-            self._record(rec, t_ns, info)
-        stage["record"] = time.perf_counter_ns() - t7
-        for ev in info.events:
-            if self.on_event is not None:
-                self.on_event(ev)
-        self.ticks += 1
-        return info
+        stage["retarget"] = t6 - t4
 
     def _wrist_fk(self, arm: _Arm) -> None:
         """The commanded wrist pose (FK of ``q_cmd``), where an engage anchors the target;
@@ -518,8 +636,9 @@ class Pipeline:
         if decision.execute:
             self.q_des[h.idx] = decision.phi
 
-    def _apply_command(self, info: TickInfo) -> None:
-        """Velocity-limit ``q_des`` into ``q_cmd``; never let a non-finite value through."""
+    def _apply_command(self, info: TickInfo, full: bool = True, frac: float = 1.0) -> None:
+        """Velocity-limit ``q_des`` into ``q_cmd`` (``frac`` of a period's travel unless
+        ``full``); never let a non-finite value through."""
         # a finite sum means every value is finite; otherwise look closely
         if not math.isfinite(float(self.q_des.sum())) and not np.all(np.isfinite(self.q_des)):
             bad = ~np.isfinite(self.q_des)
@@ -527,15 +646,49 @@ class Pipeline:
             info.nonfinite_blocked += 1
         step = self._step_buf
         np.subtract(self.q_des, self.q_cmd, out=step)
-        np.clip(step, self._neg_step_max, self._step_max, out=step)
+        if full:
+            np.clip(step, self._neg_step_max, self._step_max, out=step)
+        else:
+            lim = self._lim_buf
+            np.multiply(self._step_max, frac, out=lim)
+            np.minimum(step, lim, out=step)
+            np.negative(lim, out=lim)
+            np.maximum(step, lim, out=step)
         self.q_cmd += step
         np.clip(self.q_cmd, self.robot.q_lower_rad, self.robot.q_upper_rad, out=self.q_cmd)
         self.sim.set_command(self.q_cmd)
 
     # -- recording ---------------------------------------------------------------------------
 
+    def _record_input_step(self, rec: RecorderLike, t_ns: int, info: TickInfo) -> None:
+        """A step on input arrival: what the control stages took in and decided, the command
+        with the substep it took effect at, and its timings."""
+        self._record_control(rec, t_ns, info)
+        rec.write(
+            "/command/input",
+            t_ns,
+            InputCommandRecord(
+                self.q_cmd.copy(), info.index, info.substep, info.ingest_count, self.n_substeps
+            ),
+        )
+        rec.write(
+            "/metrics",
+            t_ns,
+            MetricsRecord(
+                sum(info.stage_ns.values()),
+                info.input_to_command_ns,
+                dict(info.stage_ns),
+                "input",
+            ),
+        )
+
     def _record(self, rec: RecorderLike, t_ns: int, info: TickInfo) -> None:
         """The tick's topics as typed records (copies; serialised on the writer thread)."""
+        self._record_control(rec, t_ns, info)
+        self._record_tick(rec, t_ns, info)
+
+    def _record_control(self, rec: RecorderLike, t_ns: int, info: TickInfo) -> None:
+        """The control stages' topics: input taken in, gate decisions, targets, IK."""
         for arm in self.arms.values():
             # the normalised input this tick took in (robot frame, paper schema)
             sh, sn = arm.new_handle, arm.new_hand
@@ -559,6 +712,8 @@ class Pipeline:
                 )
         if info.ik is not None:
             rec.write("/ik", t_ns, IkRecord(info.ik))
+
+    def _record_tick(self, rec: RecorderLike, t_ns: int, info: TickInfo) -> None:
         rec.write(
             "/command/joints",
             t_ns,

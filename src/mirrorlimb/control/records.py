@@ -46,6 +46,18 @@ class CommandRecord(NamedTuple):
     reset_seed: int | None = None
 
 
+class InputCommandRecord(NamedTuple):
+    """``/command/input``: the command of a step on input arrival, between ticks: it took
+    effect at physics substep ``substep`` (of ``substeps``) of the period tick ``tick``
+    opened, computed from the hub's first ``ingest_count`` samples."""
+
+    position: F64
+    tick: int
+    substep: int
+    ingest_count: int
+    substeps: int
+
+
 class TaskRecord(NamedTuple):
     """``/task``: a task event (``reset``, ``lifted``, ``dropped``, ``success``), the outcome so
     far and, on a reset, the new scene (seed and layout)."""
@@ -75,3 +87,4 @@ class MetricsRecord(NamedTuple):
     tick_duration_ns: int
     input_to_command_ns: int | None
     stage_ns: Mapping[str, int]
+    trigger: str = "tick"  # "tick", or "input": a step on input arrival

@@ -144,6 +144,11 @@ class ArmTeleop:
         # the config means "the robot's", which the pipeline resolves; alone it is 1:1)
         self.motion_scale = float(motion_scale or cfg.motion_scale or 1.0)
         self._dt_s = 1.0 / rate_hz
+        self._period_ns = round(1e9 / rate_hz)
+        # the time this step covers: a whole tick, or less for a step on input arrival
+        # (Pipeline.react) and the tick after it
+        self._step_dt_s = self._dt_s
+        self._last_step_ns: int | None = None
         self._home = np.asarray(home_pos_m, dtype=np.float64).copy()
         self._lo = self._home - cfg.workspace_half_extent_m
         self._hi = self._home + cfg.workspace_half_extent_m
@@ -176,6 +181,10 @@ class ArmTeleop:
         """Engage or disengage from outside (page button, ``POST /api/engage``)."""
         self._external_engage = engaged
 
+    def restore_last_step(self, t_ns: int | None) -> None:
+        """When the last step ran (replay of an episode started mid-session)."""
+        self._last_step_ns = t_ns
+
     def reset_finetune(self) -> None:
         self._finetune_rad[:] = 0.0
 
@@ -191,9 +200,17 @@ class ArmTeleop:
         wrist_pos_m: F64,
         wrist_quat_xyzw: F64,
     ) -> ArmIntent:
-        """One tick. ``handle``/``hand`` are the newest non-stale samples (None when stale or
-        missing); ``*_fresh`` say whether each arrived since the last tick. ``wrist_*`` is the
-        robot's current wrist pose (world frame), used to anchor an engagement."""
+        """One step: a control tick, or a step on input arrival between ticks. ``handle``/
+        ``hand`` are the newest non-stale samples (None when stale or missing); ``*_fresh`` say
+        whether each arrived since the last step. ``wrist_*`` is the robot's current wrist pose
+        (world frame), used to anchor an engagement. Rates (the fine-tune) integrate over the
+        time since the last step, at most one tick period."""
+        last = self._last_step_ns
+        self._last_step_ns = t_ns
+        if last is None or t_ns - last >= self._period_ns:
+            self._step_dt_s = self._dt_s
+        else:
+            self._step_dt_s = max(0, t_ns - last) / 1e9
         it = self.intent
         it.events.clear()
         it.fresh = False
@@ -339,7 +356,7 @@ class ArmTeleop:
 
     def _finetune(self, h: Handle) -> None:
         cfg = self.cfg
-        step = cfg.finetune_rate_rad_s * self._dt_s
+        step = cfg.finetune_rate_rad_s * self._step_dt_s
         sx, sy = _axis(h, AXIS_STICK_X), _axis(h, AXIS_STICK_Y)
         dz = cfg.stick_deadzone
         # stick right -> yaw right (negative about +Z); stick forward (y < 0) -> pitch down

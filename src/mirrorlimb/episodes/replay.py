@@ -9,7 +9,10 @@ fresh :class:`~mirrorlimb.inputs.hub.InputHub`, and runs
 
 Exactness: every recorded tick (``/command/joints``) carries the hub's ingest count it saw;
 before replaying that tick, payloads are fed until the replayed hub has taken in the same number
-of samples, so each tick sees exactly the samples it saw live. The pipeline starts from the
+of samples, so each tick sees exactly the samples it saw live. Control steps on input arrival
+between ticks (``/command/input``, ``control.on_input``) are replayed in the file's order the
+same way, each at its recorded time and physics substep (``Pipeline.react``), and checked like
+ticks. The pipeline starts from the
 state recorded in the episode's metadata (``initial_state``: commanded and simulated joints),
 and engage and scene-reset requests from the page or the API are applied at the ticks that
 recorded them.
@@ -48,6 +51,9 @@ from mirrorlimb.robots import load_robot
 from mirrorlimb.wire.webxr import SOURCE_HANDLE, STREAM_HAND, STREAM_HANDLE
 
 DEFAULT_TOLERANCE_RAD = 1e-9
+TICK = "/command/joints"
+INPUT_STEP = "/command/input"
+RAW = "/input/raw"
 
 
 @dataclass
@@ -74,6 +80,7 @@ class ReplayResult:
     wall_s: float = 0.0
     out: str | None = None
     starved_ticks: int = 0
+    input_steps: int = 0  # control steps on input arrival (checked like ticks)
 
     @property
     def speed_x(self) -> float:
@@ -88,6 +95,7 @@ class ReplayResult:
             "file": self.file,
             "robot": self.robot,
             "ticks": self.ticks,
+            "input_steps": self.input_steps,
             "raw_payloads": self.raw_payloads,
             "duration_s": round(self.sim_duration_s, 3),
             "wall_s": round(self.wall_s, 3),
@@ -99,27 +107,36 @@ class ReplayResult:
         }
 
 
-class _TwoTopics:
-    """Two topics of one episode read in a single pass over the file.
+class _Topics:
+    """Some topics of one episode read in a single pass over the file.
 
-    :meth:`next` returns the next message of one topic (``(log_time_ns, message)``, or None at
-    the end); messages of the other topic read on the way wait in a queue. Parsing the file
-    once instead of once per topic halves the reading cost of a replay.
+    :meth:`next` returns the next message, in file order, of one topic or of any of a few
+    (``(topic, log_time_ns, message)``, or None at the end); messages of the other topics read
+    on the way wait in their queues. Parsing the file once instead of once per topic cuts the
+    reading cost of a replay.
     """
 
-    def __init__(self, path: Path, topics: tuple[str, str]) -> None:
+    def __init__(self, path: Path, topics: tuple[str, ...]) -> None:
         self._it = EpisodeReader(path).messages(set(topics))
-        self._queues: dict[str, deque[tuple[int, bytes]]] = {t: deque() for t in topics}
+        self._queues: dict[str, deque[tuple[int, int, bytes]]] = {t: deque() for t in topics}
+        self._seq = 0
 
-    def next(self, topic: str) -> tuple[int, dict[str, Any]] | None:
-        queue = self._queues[topic]
-        while not queue:
+    def next(self, *topics: str) -> tuple[str, int, dict[str, Any]] | None:
+        queues = self._queues
+        while True:
+            best: str | None = None
+            for t in topics:
+                q = queues[t]
+                if q and (best is None or q[0][0] < queues[best][0][0]):
+                    best = t
+            if best is not None:
+                _, t_ns, data = queues[best].popleft()
+                return best, t_ns, orjson.loads(data)
             got = next(self._it, None)
             if got is None:
                 return None
-            self._queues[got[0]].append((got[1], got[2]))
-        t_ns, data = queue.popleft()
-        return t_ns, orjson.loads(data)
+            self._seq += 1
+            queues[got[0]].append((self._seq, got[1], got[2]))
 
 
 def _ingest(hub: InputHub, source: str, payload: bytes | str, recv_ns: int, max_bytes: int) -> None:
@@ -185,20 +202,20 @@ def replay(
         recorder.start(metadata={"initial_state": pipeline.initial_state()})
         pipeline.recorder = recorder
 
-    topics = _TwoTopics(src, ("/command/joints", "/input/raw"))
+    topics = _Topics(src, (TICK, INPUT_STEP, RAW))
     max_bytes = cfg.server.max_message_bytes
     t_first: int | None = None
     t_last = 0
     wall0 = time.perf_counter()
     try:
-        while (tick := topics.next("/command/joints")) is not None:
-            t_ns, cmd = tick
+        while (step := topics.next(TICK, INPUT_STEP)) is not None:
+            topic, t_ns, cmd = step
             target = int(cmd.get("ingest_count", 0)) - base
             while hub.ingest_count < target:
-                nxt = topics.next("/input/raw")
+                nxt = topics.next(RAW)
                 if nxt is None:
                     break
-                recv_ns, raw = nxt
+                _, recv_ns, raw = nxt
                 payload = _raw_payload(raw)
                 source = str(raw.get("source", ""))
                 if recorder is not None:
@@ -212,6 +229,12 @@ def replay(
                 result.raw_payloads += 1
             if hub.ingest_count != target:
                 result.starved_ticks += 1
+            if topic == INPUT_STEP:  # a control step on input arrival, between two ticks
+                pipeline.react(t_ns, substep=int(cmd.get("substep", 0)), force=True)
+                result.input_steps += 1
+                if check:
+                    _compare(result, cmd, pipeline.q_cmd, names, t_ns, tolerance_rad, max_reported)
+                continue
             if cmd.get("reset") is not None:  # a scene reset recorded with this tick
                 pipeline.queue_reset(int(cmd["reset"]))
             for arm, on in (cmd.get("engage") or {}).items():

@@ -26,6 +26,7 @@ from mirrorlimb.control.records import (
     CommandRecord,
     GateRecord,
     IkRecord,
+    InputCommandRecord,
     MetricsRecord,
     StateRecord,
     TargetRecord,
@@ -210,15 +211,37 @@ JOINTS: Final[JsonSchema] = {
     },
     "required": ["position"],
 }
+INPUT_COMMAND: Final[JsonSchema] = {
+    "type": "object",
+    "title": "mirrorlimb.InputCommand",
+    "description": (
+        "The command of a control step on input arrival, between two ticks: joint positions "
+        "(rad or m; null where not finite), in effect from physics substep `substep` of the "
+        "`substeps` of the period tick `tick` opened; computed from the input hub's first "
+        "`ingest_count` samples."
+    ),
+    "properties": {
+        "position": _OPT_NUMS,
+        "tick": {"type": "integer", "minimum": 0},
+        "substep": {"type": "integer", "minimum": 0},
+        "substeps": {"type": "integer", "minimum": 1},
+        "ingest_count": {"type": "integer", "minimum": 0},
+    },
+    "required": ["position", "tick", "substep", "ingest_count"],
+}
 METRICS: Final[JsonSchema] = {
     "type": "object",
     "title": "mirrorlimb.Metrics",
     "description": (
-        "Per-tick metrics; every *_ms number is summarised by `mirrorlimb info`; "
+        'Per-tick metrics, and per control step on input arrival (`trigger` "input": '
+        "`step_duration_ms` and `step_<stage>_ms` instead of `tick_duration_ms` and "
+        "`<stage>_ms`); every *_ms number is summarised by `mirrorlimb info`; "
         "null where a value was not finite (e.g. no input yet)."
     ),
     "properties": {
+        "trigger": {"enum": ["tick", "input"]},
         "tick_duration_ms": _OPT_NUM,
+        "step_duration_ms": _OPT_NUM,
         "input_age_ms": _OPT_NUM,
         "input_to_command_ms": _OPT_NUM,
     },
@@ -250,6 +273,7 @@ TOPIC_SCHEMAS: Final[Mapping[str, JsonSchema]] = {
     "/target/right": POSE_IN_FRAME,
     "/ik": IK,
     "/command/joints": JOINTS,
+    "/command/input": INPUT_COMMAND,
     "/state/joints": JOINTS,
     "/tf": FRAME_TRANSFORMS,
     "/metrics": METRICS,
@@ -391,6 +415,16 @@ def _command_record(r: CommandRecord) -> dict[str, Any]:
     return out
 
 
+def _input_command_record(r: InputCommandRecord) -> dict[str, Any]:
+    return {
+        "position": r.position.tolist(),
+        "tick": r.tick,
+        "substep": r.substep,
+        "substeps": r.substeps,
+        "ingest_count": r.ingest_count,
+    }
+
+
 def _task_record(r: TaskRecord) -> dict[str, Any]:
     out: dict[str, Any] = {"event": r.event, "outcome": dict(r.outcome)}
     if r.scene is not None:
@@ -410,7 +444,15 @@ def _transforms_record(r: TransformsRecord) -> dict[str, Any]:
 
 def _metrics_record(r: MetricsRecord) -> dict[str, Any]:
     i2c = r.input_to_command_ns
+    if r.trigger == "input":
+        return {
+            "trigger": "input",
+            "step_duration_ms": r.tick_duration_ns / 1e6,
+            "input_to_command_ms": None if i2c is None else i2c / 1e6,
+            **{f"step_{k}_ms": v / 1e6 for k, v in r.stage_ns.items()},
+        }
     return {
+        "trigger": "tick",
         "tick_duration_ms": r.tick_duration_ns / 1e6,
         "input_to_command_ms": None if i2c is None else i2c / 1e6,
         **{f"{k}_ms": v / 1e6 for k, v in r.stage_ns.items()},
@@ -423,6 +465,7 @@ RECORD_MESSAGES: dict[type, Callable[[Any], dict[str, Any]]] = {
     TargetRecord: _target_record,
     IkRecord: _ik_record,
     CommandRecord: _command_record,
+    InputCommandRecord: _input_command_record,
     StateRecord: _state_record,
     TransformsRecord: _transforms_record,
     MetricsRecord: _metrics_record,

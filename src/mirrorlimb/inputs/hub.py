@@ -44,6 +44,8 @@ class _Counter:
     def __init__(self) -> None:
         self.lock = threading.Lock()
         self.count = 0
+        #: called (outside the lock) after every accepted sample: wakes the control loop
+        self.notify: Callable[[], None] | None = None
 
 
 class LatestSlot(Generic[T]):
@@ -63,9 +65,15 @@ class LatestSlot(Generic[T]):
 
     def put(self, sample: Sample[T]) -> None:
         with self._lock:
-            self._sample = sample
-            self._version += 1
-            self._counter.count += 1
+            self._put_locked(sample)
+        notify = self._counter.notify
+        if notify is not None:
+            notify()
+
+    def _put_locked(self, sample: Sample[T]) -> None:
+        self._sample = sample
+        self._version += 1
+        self._counter.count += 1
 
     def get(self) -> Sample[T] | None:
         with self._lock:
@@ -177,6 +185,23 @@ class InputHub:
                 sink(source, recv_ns, payload)
             except Exception:  # the recorder must never break input handling
                 logging.getLogger(__name__).exception("raw sink failed")
+
+    def put_sides(
+        self, slots: dict[str, LatestSlot[Any]], samples: list[tuple[str, Sample[Any]]]
+    ) -> None:
+        """Put the samples of one payload (``(side, sample)``, into ``slots``: ``handle`` or
+        ``hand``) at once: a control step sees all of them or none (replay feeds whole
+        payloads), and the control loop is woken once."""
+        with self._counter.lock:
+            for side, sample in samples:
+                slots[side]._put_locked(sample)
+        notify = self._counter.notify
+        if notify is not None:
+            notify()
+
+    def set_notify(self, notify: Callable[[], None] | None) -> None:
+        """Call ``notify`` after every accepted payload (the control loop's wake-up)."""
+        self._counter.notify = notify
 
     @property
     def ingest_count(self) -> int:

@@ -20,17 +20,18 @@ def put_frame(
     recv_ns: int,
 ) -> None:
     """Put each side of a robot-frame frame into the hub's slots; count it as accepted."""
+    seq, stamp = robot_frame.seq, robot_frame.timestamp
     if isinstance(robot_frame, schema.HandleFrame):
-        for h in robot_frame.data:
-            hub.handle[h.handedness].put(
-                Sample(h, robot_frame.seq, recv_ns, source, robot_frame.timestamp)
-            )
+        hub.put_sides(
+            hub.handle,
+            [(h.handedness, Sample(h, seq, recv_ns, source, stamp)) for h in robot_frame.data],
+        )
         hub.stats[STREAM_HANDLE].accepted(recv_ns)
     else:
-        for hand in robot_frame.data:
-            hub.hand[hand.handedness].put(
-                Sample(hand, robot_frame.seq, recv_ns, source, robot_frame.timestamp)
-            )
+        hub.put_sides(
+            hub.hand,
+            [(h.handedness, Sample(h, seq, recv_ns, source, stamp)) for h in robot_frame.data],
+        )
         hub.stats[STREAM_HAND].accepted(recv_ns)
 
 
