@@ -174,7 +174,7 @@ async def test_connect_without_or_with_wrong_token_is_refused(
         with pytest.raises(socketio.exceptions.ConnectionError):
             await c.connect(server.port, token=token)
     assert server.web_snapshot(0)["clients"] == 0
-    assert server.web_snapshot(0)["rejected"]["sio_bad_token"] == 4
+    assert server.web_snapshot(0)["rejected"] == {"sio_no_token": 2, "sio_bad_token": 2}
     ok = clients()
     await ok.connect(server.port)
     await wait_until(lambda: ok.roles == ["controller"])

@@ -64,6 +64,9 @@ class ServerConfig:
     max_rate_hz: float = _f(
         200.0, lo=1.0, hi=10000.0, doc="per-client, per-event frame rate cap; excess is dropped"
     )
+    max_clients: int = _f(
+        64, lo=1, hi=4096, doc="Socket.IO connections at once; more are refused (too_many_clients)"
+    )
     latest_dir: str = _f("", doc="where latest-frame JSON files go; empty = user data dir")
     latest_file_hz: float = _f(
         30.0, lo=0.0, hi=200.0, doc="latest-frame files are rewritten at most this often; 0 = off"

@@ -18,7 +18,12 @@ One aiohttp application on one TLS port serves
 Every Socket.IO connection and API call but ``POST /api/pair`` carries the daemon's token
 (``auth={"token": T}``; ``Authorization: Bearer T`` or ``?token=T``), compared in constant
 time. Browser origins other than the server's own
-(``https://<certificate name or address>:<port>``) are refused.
+(``https://<certificate name or address>:<port>``) are refused, and so is a connection beyond
+``max_clients``. Each refusal is counted by reason (``web.rejected`` in ``/api/status``:
+``sio_no_token``, ``sio_bad_token``, ``sio_bad_origin``, ``sio_too_many_clients``, ``api_*``,
+``pair_*``) and logged at most once per 5 s per reason; accepted connections are counted in
+``web.connections``. Per-connection state lives in ``_clients`` only and leaves with the
+client (``disconnect_hooks`` let the scene and feedback channels drop theirs).
 
 Input path, per message: first the connection-level checks, ``not_controller`` (only one
 client controls at a time, the others observe) and ``rate_limited`` (per client and event, a
@@ -49,7 +54,7 @@ import time
 from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import orjson
 import socketio
@@ -197,6 +202,12 @@ class WebServer:
         self._clients: dict[str, _Client] = {}
         self._controller: str | None = None
         self._rejected: dict[str, int] = {}
+        #: Socket.IO connections: ``accepted`` (as controller or observer), ``observers``
+        #: (accepted while another client controlled), ``closed``, ``handovers`` (an observer
+        #: became the controller), ``peak`` (most clients at once)
+        self._connections = dict.fromkeys(
+            ("accepted", "observers", "closed", "handovers", "peak"), 0
+        )
         self._rlog = RateLimitedLog(log)
         self._runner: web.AppRunner | None = None
         self._latest_task: asyncio.Task[None] | None = None
@@ -366,6 +377,12 @@ class WebServer:
             "clients": len(self._clients),
             "controller": self._controller is not None,
             "rejected": dict(self._rejected),
+            "connections": {
+                **self._connections,
+                # Engine.IO sessions, Socket.IO-connected or not (a refused client's lasts
+                # until it closes it or misses a ping)
+                "engineio_sessions": len(self.sio.eio.sockets),
+            },
             "streams": {
                 name: self.hub.stats[name].snapshot(now_ns) for name in (STREAM_HANDLE, STREAM_HAND)
             },
@@ -593,31 +610,52 @@ class WebServer:
 
     # ------------------------------------------------------------------ Socket.IO
 
+    def _refuse(self, reason: str, environ: Mapping[str, Any], message: str) -> NoReturn:
+        """Count a refused Socket.IO connection under ``reason``, log it (at most once per
+        5 s per reason) and refuse it with ``message`` (what the client is told)."""
+        self._reject(reason)
+        self._rlog.warning(
+            reason,
+            self._clock_ns(),
+            "Socket.IO connection from %s refused (%s): %s",
+            environ.get("REMOTE_ADDR", "?"),
+            reason,
+            message,
+        )
+        raise socketio.exceptions.ConnectionRefusedError(message)
+
     async def _sio_connect(self, sid: str, environ: Mapping[str, Any], auth: Any = None) -> None:
         token = auth.get("token") if isinstance(auth, dict) else None
+        # Missing and wrong tokens are counted apart but told the same.
+        if not isinstance(token, str) or not token:
+            self._refuse("sio_no_token", environ, "missing or wrong token")
         if not self._token_ok(token):
-            self._reject("sio_bad_token")
-            self._rlog.warning(
-                "sio_bad_token",
-                self._clock_ns(),
-                "Socket.IO connection from %s refused: missing or wrong token",
-                environ.get("REMOTE_ADDR", "?"),
-            )
-            raise socketio.exceptions.ConnectionRefusedError("missing or wrong token")
+            self._refuse("sio_bad_token", environ, "missing or wrong token")
         origin = environ.get("HTTP_ORIGIN")
         if origin is not None and origin not in self._origins:
-            self._reject("sio_bad_origin")
-            raise socketio.exceptions.ConnectionRefusedError("cross-origin connection refused")
+            self._refuse("sio_bad_origin", environ, "cross-origin connection refused")
+        if len(self._clients) >= self.cfg.max_clients:
+            self._refuse(
+                "sio_too_many_clients",
+                environ,
+                f"too many clients ({self.cfg.max_clients}, server.max_clients)",
+            )
         now_ns = self._clock_ns()
         self._clients[sid] = _Client(sid, now_ns, self._burst)
+        conns = self._connections
+        conns["accepted"] += 1
+        conns["peak"] = max(conns["peak"], len(self._clients))
         if self._controller is None:
             self._controller = sid
+        else:
+            conns["observers"] += 1
         # Emitting inside the connect handler is delivered after the connect packet.
         role = "controller" if self._controller == sid else "observer"
         await self.sio.emit("role", {"role": role}, to=sid)
 
     async def _sio_disconnect(self, sid: str, reason: Any = None) -> None:
-        self._clients.pop(sid, None)
+        if self._clients.pop(sid, None) is not None:
+            self._connections["closed"] += 1
         for hook in self.disconnect_hooks:
             hook(sid)
         if self._controller == sid:
@@ -625,6 +663,7 @@ class WebServer:
             if self._clients:
                 nxt = min(self._clients.values(), key=lambda c: c.connected_ns)
                 self._controller = nxt.sid
+                self._connections["handovers"] += 1
                 with contextlib.suppress(Exception):
                     await self.sio.emit("role", {"role": "controller"}, to=nxt.sid)
 
