@@ -206,6 +206,10 @@ async def test_connections_coming_and_going_leave_no_state_and_keep_the_controll
             conns = status["web"]["connections"]
             assert conns["accepted"] == 1 + 96 and conns["observers"] == 96
             assert conns["closed"] == 96 and conns["handovers"] == 0
+            # a goodbye may race the client's close of its transport: only the sum is certain
+            by_reason = conns["closed_by_reason"]
+            assert set(by_reason) <= {"client disconnect", "transport close"}
+            assert sum(by_reason.values()) == 96
             assert status["streams"]["webxr_handle"]["drops"] == {"not_controller": 96}
     finally:
         await d.shutdown()

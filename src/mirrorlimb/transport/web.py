@@ -208,6 +208,7 @@ class WebServer:
         self._connections = dict.fromkeys(
             ("accepted", "observers", "closed", "handovers", "peak"), 0
         )
+        self._closed_by: dict[str, int] = {}
         self._rlog = RateLimitedLog(log)
         self._runner: web.AppRunner | None = None
         self._latest_task: asyncio.Task[None] | None = None
@@ -379,6 +380,7 @@ class WebServer:
             "rejected": dict(self._rejected),
             "connections": {
                 **self._connections,
+                "closed_by_reason": dict(self._closed_by),
                 # Engine.IO sessions, Socket.IO-connected or not (a refused client's lasts
                 # until it closes it or misses a ping)
                 "engineio_sessions": len(self.sio.eio.sockets),
@@ -656,10 +658,16 @@ class WebServer:
     async def _sio_disconnect(self, sid: str, reason: Any = None) -> None:
         if self._clients.pop(sid, None) is not None:
             self._connections["closed"] += 1
+            # python-socketio's reasons: a handful of fixed strings
+            key = str(reason)[:40] if reason is not None else "unknown"
+            self._closed_by[key] = self._closed_by.get(key, 0) + 1
         for hook in self.disconnect_hooks:
             hook(sid)
         if self._controller == sid:
             self._controller = None
+            self._rlog.warning(
+                "controller_left", self._clock_ns(), "the controlling client left (%s)", reason
+            )
             if self._clients:
                 nxt = min(self._clients.values(), key=lambda c: c.connected_ns)
                 self._controller = nxt.sid
