@@ -220,6 +220,10 @@ class WebServer:
             ping_timeout=cfg.ping_timeout_s,
             logger=False,
             engineio_logger=False,
+            # Run each event's handler inline, not as a task of its own: the handlers are
+            # quick (the frame handlers never await), and a task per 90 Hz frame was pure
+            # event-loop overhead (benchmarks/web_cost.py). A client's events stay in order.
+            async_handlers=False,
         )
         self.sio.on("connect", self._sio_connect)
         self.sio.on("disconnect", self._sio_disconnect)
