@@ -281,7 +281,7 @@ class Server:
     def frames(self) -> int:
         from mirrorlimb.wire.webxr import STREAM_HANDLE
 
-        return self.hub.stats[STREAM_HANDLE].frames
+        return int(self.hub.stats[STREAM_HANDLE].frames)
 
     def dropped(self) -> dict[str, int]:
         from mirrorlimb.wire.webxr import STREAM_HANDLE
