@@ -18,6 +18,7 @@ joints or WebXR's 25 (no palm): the latter is converted to 26 with a derived pal
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from itertools import chain
@@ -55,6 +56,9 @@ MAX_AXES = 16
 MAX_HANDS = 2
 MAX_ID_CHARS = 64
 MAX_COORD_M = 100.0  # a tracked pose further than this from the origin is not a real pose
+#: The most ``[`` and ``{`` (in strings too) a payload orjson refused may hold for the standard
+#: parser (a frame has < 200; nesting this deep stays far inside Python's recursion limit).
+MAX_FALLBACK_CONTAINERS = 256
 
 
 @dataclass(frozen=True, slots=True)
@@ -153,6 +157,11 @@ def _as_str(value: Any, where: str, max_len: int = MAX_ID_CHARS) -> str:
         raise _fail("bad_type", f"{where}: expected a string, got {type(value).__name__}")
     if len(value) > max_len:
         raise _fail("bad_length", f"{where}: string longer than {max_len} characters")
+    if not value.isascii():
+        try:  # the standard parser lets lone surrogates through; no UTF-8 encoder takes them
+            value.encode("utf-8")
+        except UnicodeEncodeError:
+            raise _fail("bad_type", f"{where}: not a valid Unicode string") from None
     return value
 
 
@@ -166,7 +175,10 @@ def _as_floats(value: Any, n: int | None, where: str, max_len: int = 64) -> F64:
     for v in value:
         if isinstance(v, bool) or not isinstance(v, int | float):
             raise _fail("bad_type", f"{where}: expected numbers, got {v!r:.40}")
-    arr = np.array(value, dtype=np.float64)
+    try:
+        arr = np.array(value, dtype=np.float64)
+    except OverflowError:  # an integer beyond every float (a JSON number may have 400 digits)
+        raise _fail("out_of_range", f"{where}: an integer too large for a float") from None
     if not np.all(np.isfinite(arr)):
         raise _fail("nonfinite", f"{where}: NaN or infinite value")
     return arr
@@ -174,7 +186,8 @@ def _as_floats(value: Any, n: int | None, where: str, max_len: int = 64) -> F64:
 
 def _as_quat(value: Any, where: str) -> F64:
     q = _as_floats(value, 4, where)
-    norm = float(np.linalg.norm(q))
+    # (components beyond 2 would overflow the norm of huge values; no unit quaternion has one)
+    norm = float(np.linalg.norm(q)) if float(np.max(np.abs(q))) <= 2.0 else math.inf
     if abs(norm - 1.0) > QUAT_NORM_TOLERANCE:
         raise _fail(
             "bad_quaternion",
@@ -378,7 +391,7 @@ def _fast_root(obj: Any) -> tuple[int, int, list[Any] | tuple[Any, ...]] | None:
 
 
 def _fast_str(value: Any) -> TypeGuard[str]:
-    return type(value) is str and len(value) <= MAX_ID_CHARS
+    return type(value) is str and len(value) <= MAX_ID_CHARS and value.isascii()
 
 
 def _fast_pose_lists(value: Any) -> tuple[list[Any], list[Any]] | None:
@@ -594,8 +607,20 @@ def parse_json(payload: str | bytes, max_bytes: int = 1 << 20) -> Any:
     except orjson.JSONDecodeError:
         pass
     # What orjson refuses, the standard parser judges, so the verdicts stay its own (an
-    # overflowing 1e999 is a number, infinite, dropped as non-finite; a 70-bit integer is
-    # an integer); NaN and Infinity are not JSON.
+    # overflowing 1e999 is a number, infinite, dropped as non-finite; a 400-digit integer is
+    # an integer); NaN and Infinity are not JSON. Its recursion shares Python's stack, so
+    # deep nesting would pass or fail with the caller's stack depth (live and replay differ):
+    # it gets only payloads with few enough arrays and objects never to reach the limit.
+    if isinstance(payload, bytes):
+        containers = payload.count(b"[") + payload.count(b"{")
+    else:
+        containers = payload.count("[") + payload.count("{")
+    if containers > MAX_FALLBACK_CONTAINERS:
+        raise _fail(
+            "bad_json",
+            f"not JSON that orjson reads, and more than {MAX_FALLBACK_CONTAINERS} arrays and "
+            "objects for the standard parser",
+        )
     try:
         return json.loads(payload, parse_constant=_reject_constant)
     except (ValueError, RecursionError) as exc:
