@@ -175,7 +175,7 @@ def _joints(data: bytes, offset: int, valid_mask: int) -> tuple[F32, NDArray[np.
     if dev[:, 0].max() > 0.5:
         raise ProtocolError("out_of_range", f"a joint is further than {MAX_COORD_M} m out")
     j = int(np.argmax(dev[:, 1]))
-    norm = float(np.linalg.norm(wire[j, 3:]))
+    norm = float(np.linalg.norm(robot[j, 3:]))  # float64: float32 would overflow for ~1e20
     raise ProtocolError(
         "quat_norm", f"joint {j} quaternion norm {norm:.4f} is not 1 +- {QUAT_NORM_TOLERANCE}"
     )
