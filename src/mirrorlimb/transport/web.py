@@ -663,11 +663,13 @@ class WebServer:
         self.hub.stats[stream].dropped(reason)
         self._rlog.warning(reason, now_ns, "%s frame from %s dropped: %s", stream, sid, message)
 
-    async def _sio_handle(self, sid: str, data: Any = None) -> None:
-        self.handle_payload(sid, EVENT_HANDLE, data, self._clock_ns())
+    # A message with several arguments arrives as one list (dropped by the decoder, counted):
+    # without ``*more`` python-socketio raised TypeError from the call, uncounted.
+    async def _sio_handle(self, sid: str, data: Any = None, *more: Any) -> None:
+        self.handle_payload(sid, EVENT_HANDLE, [data, *more] if more else data, self._clock_ns())
 
-    async def _sio_hand(self, sid: str, data: Any = None) -> None:
-        self.handle_payload(sid, EVENT_HAND, data, self._clock_ns())
+    async def _sio_hand(self, sid: str, data: Any = None, *more: Any) -> None:
+        self.handle_payload(sid, EVENT_HAND, [data, *more] if more else data, self._clock_ns())
 
     def handle_payload(self, sid: str, event: str, data: Any, now_ns: int) -> bool:
         """Process one Socket.IO message of ``event``; True when it reached the hub."""
