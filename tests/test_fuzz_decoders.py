@@ -129,6 +129,7 @@ def valid_handle_payload(seed: int) -> dict[str, Any]:
     rng = np.random.default_rng(seed)
     sides = [("left",), ("right",), ("left", "right"), ()][seed % 4]
     if seed % 3 == 0:  # the synthetic operator's own payload builder
+        ax = rng.uniform(-1, 1, 4)
         states = {
             s: ControllerState(
                 rng.uniform(-2, 2, 3),
@@ -136,7 +137,7 @@ def valid_handle_payload(seed: int) -> dict[str, Any]:
                 squeeze=float(rng.uniform()),
                 trigger=float(rng.uniform()),
                 pressed=(4,),
-                axes=tuple(float(a) for a in rng.uniform(-1, 1, 4)),  # type: ignore[arg-type]
+                axes=(float(ax[0]), float(ax[1]), float(ax[2]), float(ax[3])),
             )
             for s in sides
         }
