@@ -186,7 +186,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 page.wait_for_selector("body[data-scene-loaded='true']", timeout=120000)
                 page.click("#enter-xr")
                 page.wait_for_selector("body[data-in-xr='true']", timeout=30000)
-                reniced = renice_gpu_process(args.gpu_nice)
+                reniced = renice_gpu_process(args.gpu_nice, args.gpu_cpu)
                 page.evaluate("window.__xrDevice.controllers.right.updateButtonValue('squeeze', 1)")
                 page.evaluate(_MOTION_JS)
                 if args.page_eval:
@@ -212,6 +212,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 "glb_bytes": len(scene.export.glb),
                 "glb_triangles": scene.export.triangles,
                 "gpu_process_nice": args.gpu_nice if reniced else None,
+                "gpu_process_cpu": args.gpu_cpu if reniced else None,
                 "gpu_process_threads_reniced": reniced,
                 "xr_frames": summary["frames"],
                 "xr_frame_rate_hz": round(summary["frames"] / elapsed, 1),
@@ -239,7 +240,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             dt.close()
 
 
-def renice_gpu_process(nice: int) -> int:
+def renice_gpu_process(nice: int, cpu: int | None = None) -> int:
     """Lower the priority of every thread of chromium's GPU process (SwiftShader rasterises
     on the CPU there) to ``nice``; returns how many threads were changed (0: none found, or
     ``nice`` is 0).
@@ -249,7 +250,7 @@ def renice_gpu_process(nice: int) -> int:
     then counts their work as JavaScript time. At a lower priority they run when the page's
     JavaScript does not (the frame rate, GPU-bound, barely changes).
     """
-    if nice <= 0:
+    if nice <= 0 and cpu is None:
         return 0
     changed = 0
     for proc in Path("/proc").iterdir():
@@ -260,7 +261,11 @@ def renice_gpu_process(nice: int) -> int:
             if b"--type=gpu-process" not in cmdline:
                 continue
             for task in (proc / "task").iterdir():
-                os.setpriority(os.PRIO_PROCESS, int(task.name), nice)
+                tid = int(task.name)
+                if nice > 0:
+                    os.setpriority(os.PRIO_PROCESS, tid, nice)
+                if cpu is not None:
+                    os.sched_setaffinity(tid, {cpu})
                 changed += 1
         except (OSError, ValueError):
             continue
@@ -286,6 +291,12 @@ def main(argv: list[str] | None = None) -> int:
         type=int,
         default=10,
         help="nice value for chromium's GPU process threads (0: leave them as they are)",
+    )
+    ap.add_argument(
+        "--gpu-cpu",
+        type=int,
+        default=None,
+        help="pin chromium's GPU process threads to this CPU (the software GPU off the page's)",
     )
     ap.add_argument(
         "--page-eval",

@@ -463,6 +463,10 @@ def main(argv: list[str] | None = None) -> int:
         "--no-compress", action="store_true",
         help="the client does not offer permessage-deflate (browsers do)",
     )  # fmt: skip
+    ap.add_argument(
+        "--loop", choices=("asyncio", "uvloop"), default="asyncio",
+        help="the server's event loop",
+    )  # fmt: skip
     ap.add_argument("--client", nargs=4, metavar=("PORT", "CA", "SECONDS", "COMPRESS"),
                     help=argparse.SUPPRESS)  # fmt: skip
     args = ap.parse_args(argv)
@@ -472,9 +476,16 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     modes = ["handler", "floor"] if args.mode == "both" else [args.mode]
     seconds = 5.0 if args.quick else 15.0
-    result = asyncio.run(
-        main_async(modes, seconds, args.runs, not args.no_profile, not args.no_compress)
-    )
+    loop_factory = None
+    if args.loop == "uvloop":
+        import uvloop
+
+        loop_factory = uvloop.new_event_loop
+    with asyncio.Runner(loop_factory=loop_factory) as runner:
+        result = runner.run(
+            main_async(modes, seconds, args.runs, not args.no_profile, not args.no_compress)
+        )
+    result["event_loop"] = args.loop
     print(json.dumps(result, indent=1))
     return 0
 

@@ -63,3 +63,17 @@ def test_unknown_subcommand_is_refused(capsys: pytest.CaptureFixture[str]) -> No
         cli.main(["no-such-command"])
     assert info.value.code == 2
     assert "invalid choice" in capsys.readouterr().err
+
+
+def test_serve_and_demo_run_on_the_configured_event_loop() -> None:
+    import asyncio
+
+    from mirrorlimb.commands import run_loop
+
+    async def loop_module() -> str:
+        return type(asyncio.get_running_loop()).__module__
+
+    uv = run_loop(config.load(overrides={"server.event_loop": "uvloop"}), loop_module())
+    assert uv.startswith("uvloop")  # a dependency: installed with the package
+    plain = run_loop(config.load(overrides={"server.event_loop": "asyncio"}), loop_module())
+    assert plain.startswith("asyncio")

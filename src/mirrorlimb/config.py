@@ -69,7 +69,13 @@ class ServerConfig:
     )
     latest_dir: str = _f("", doc="where latest-frame JSON files go; empty = user data dir")
     latest_file_hz: float = _f(
-        30.0, lo=0.0, hi=200.0, doc="latest-frame files are rewritten at most this often; 0 = off"
+        10.0, lo=0.0, hi=200.0, doc="latest-frame files are rewritten at most this often; 0 = off"
+    )
+    event_loop: str = _f(
+        "uvloop",
+        choices=("uvloop", "asyncio"),
+        doc="the daemon's event loop (serve, demo): uvloop (libuv: less CPU per message and "
+        "less loop lag; asyncio's own when uvloop is not installed) or asyncio",
     )
     ping_interval_s: float = _f(
         10.0, lo=1.0, hi=120.0, doc="Engine.IO ping period (keeps idle headset links alive)"

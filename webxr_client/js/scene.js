@@ -2,8 +2,10 @@
 //
 // The daemon sends the scene's geometry once (GET /api/scene.glb, robot frame, one node per
 // moving body) and then `scene-poses` (binary, scene_wire.js) at its stream rate. The page
-// merges the geometry for few draw calls: every moving body's meshes into ONE skinned mesh
-// rigidly bound to one bone per body (the bone takes the body's streamed pose), the static
+// merges the geometry for few draw calls: every moving body's meshes into ONE mesh whose
+// vertices carry their body's index, moved in the vertex shader by that body's matrix (a uniform
+// array filled from one bone per body, which takes the body's streamed pose: a rigid skinning,
+// one matrix per vertex instead of three.js's four blended bone-texture fetches), the static
 // geometry into one mesh, the floor into another (hidden in passthrough). Colours become vertex
 // colours; faces are shaded flat (the GLB has no normals).
 //
@@ -11,11 +13,12 @@
 //                                  or front)
 //                                > robotFrame (fixed robot -> WebXR rotation, frames.js)
 //                                > bones (one per body, robot-frame poses) + static meshes
-//                      > content > skinned mesh (identity: its bones carry the whole transform)
+//                      > content > body meshes (identity: the bones' matrices carry the whole
+//                                   transform)
 import {
-  AmbientLight, Bone, BoxGeometry, BufferAttribute, BufferGeometry, Color, DirectionalLight, Group,
-  HemisphereLight, Matrix4, Mesh, MeshBasicMaterial, MeshLambertMaterial, Quaternion, Scene,
-  Skeleton, SkinnedMesh, SphereGeometry, Vector3, WebGLRenderer,
+  AmbientLight, BoxGeometry, BufferAttribute, BufferGeometry, Color, DirectionalLight, Group,
+  HemisphereLight, Matrix4, Mesh, MeshBasicMaterial, MeshLambertMaterial, Object3D, Quaternion,
+  Scene, SphereGeometry, Vector3, WebGLRenderer,
 } from 'three';
 import { GLTFLoader } from 'three/addons/loaders/GLTFLoader.js';
 import { webxrFromRobotMatrix } from './frames.js';
@@ -44,7 +47,8 @@ function yawOf(d) {
   return Math.atan2(-d.x, -d.z);
 }
 
-/** Merge mesh parts into one geometry with vertex colours (and skin attributes if `skinned`). */
+/** Merge mesh parts into one geometry with vertex colours (and each vertex's body index, the
+ * `body` attribute, if `skinned`). */
 function mergeParts(parts, skinned) {
   let nv = 0;
   let ni = 0;
@@ -55,8 +59,7 @@ function mergeParts(parts, skinned) {
   const pos = new Float32Array(3 * nv);
   const col = new Float32Array(3 * nv);
   const index = nv > 65535 ? new Uint32Array(ni) : new Uint16Array(ni);
-  const skinIndex = skinned ? new Uint16Array(4 * nv) : null;
-  const skinWeight = skinned ? new Float32Array(4 * nv) : null;
+  const body = skinned ? new Float32Array(nv) : null;
   let v0 = 0;
   let i0 = 0;
   for (const p of parts) {
@@ -66,10 +69,7 @@ function mergeParts(parts, skinned) {
       const o = 3 * (v0 + k);
       pos[o] = _v.x; pos[o + 1] = _v.y; pos[o + 2] = _v.z;
       col[o] = p.color.r; col[o + 1] = p.color.g; col[o + 2] = p.color.b;
-      if (skinned) {
-        skinIndex[4 * (v0 + k)] = p.bone;
-        skinWeight[4 * (v0 + k)] = 1;
-      }
+      if (skinned) body[v0 + k] = p.bone;
     }
     const idx = p.geometry.index;
     if (idx) {
@@ -84,10 +84,7 @@ function mergeParts(parts, skinned) {
   const g = new BufferGeometry();
   g.setAttribute('position', new BufferAttribute(pos, 3));
   g.setAttribute('color', new BufferAttribute(col, 3));
-  if (skinned) {
-    g.setAttribute('skinIndex', new BufferAttribute(skinIndex, 4));
-    g.setAttribute('skinWeight', new BufferAttribute(skinWeight, 4));
-  }
+  if (skinned) g.setAttribute('body', new BufferAttribute(body, 1));
   g.setIndex(new BufferAttribute(index, 1));
   return g;
 }
@@ -97,12 +94,25 @@ function mergeParts(parts, skinned) {
 const NEAR_CUT = { value: 0 };
 const OVERLAY_NEAR_CUT_M = 0.35;
 
-function material(transparent) {
+/** Flat-shaded vertex-coloured Lambert; with `bodies` ({value: Float32Array(16 n)}, column-major
+ * world matrices) each vertex is moved by the matrix of its `body` attribute. */
+function material(transparent, bodies = null) {
   const m = new MeshLambertMaterial({
     vertexColors: true, flatShading: true, transparent, opacity: transparent ? 0.5 : 1,
   });
+  // the program differs with the body matrices (three.js would otherwise share one program)
+  const key = bodies ? `bodies-${bodies.value.length / 16}` : 'plain';
+  m.customProgramCacheKey = () => key;
   m.onBeforeCompile = (shader) => {
     shader.uniforms.nearCut = NEAR_CUT;
+    if (bodies) {
+      const n = bodies.value.length / 16;
+      shader.uniforms.bodyMatrices = bodies;
+      shader.vertexShader = shader.vertexShader
+        .replace('void main() {', `attribute float body;\nuniform mat4 bodyMatrices[${n}];\nvoid main() {`)
+        .replace('#include <begin_vertex>',
+          'vec3 transformed = ( bodyMatrices[ int( body + 0.5 ) ] * vec4( position, 1.0 ) ).xyz;');
+    }
     shader.fragmentShader = shader.fragmentShader
       .replace('void main() {', 'uniform float nearCut;\nvoid main() {')
       .replace('#include <clipping_planes_fragment>',
@@ -234,10 +244,10 @@ export class SceneView {
     gltf.scene.updateMatrixWorld(true);
     for (const b of this.bones) b.removeFromParent();
     this.robotFrame.clear();
-    if (this.skinned) this.skinned.removeFromParent();
+    for (const m of this.bodyMeshes || []) m.removeFromParent();
     this.bodies = info.bodies.slice();
     this.bones = this.bodies.map((name) => {
-      const bone = new Bone();
+      const bone = new Object3D();
       bone.name = name;
       return bone;
     });
@@ -267,16 +277,25 @@ export class SceneView {
       });
     }
     for (const b of this.bones) this.robotFrame.add(b);
-    const skeleton = new Skeleton(this.bones, this.bones.map(() => new Matrix4()));
-    this.skinnedMeshes = [];
+    // every body's world matrix, refreshed once per frame after three.js updated the graph
+    const bodies = { value: new Float32Array(16 * Math.max(1, this.bones.length)) };
+    const bones = this.bones;
+    const fill = () => {
+      if (this._bodiesFrame === this.stats.frames) return; // once per frame, not per eye
+      this._bodiesFrame = this.stats.frames;
+      const a = bodies.value;
+      for (let k = 0; k < bones.length; k++) a.set(bones[k].matrixWorld.elements, 16 * k);
+    };
+    this._bodiesFrame = -1;
+    this.bodyMeshes = [];
     for (const [key, transparent] of [['opaque', false], ['transparent', true]]) {
       if (!parts[key].length) continue;
-      const mesh = new SkinnedMesh(mergeParts(parts[key], true), material(transparent));
+      const mesh = new Mesh(mergeParts(parts[key], true), material(transparent, bodies));
       mesh.name = `bodies-${key}`;
-      mesh.frustumCulled = false; // bounds follow the bones, not the bind pose
-      mesh.bind(skeleton, new Matrix4());
+      mesh.frustumCulled = false; // bounds follow the bodies, not the geometry as merged
+      mesh.onBeforeRender = fill;
       this.content.add(mesh);
-      this.skinnedMeshes.push(mesh);
+      this.bodyMeshes.push(mesh);
     }
     for (const [key, transparent] of [['static', false], ['staticT', true]]) {
       if (!parts[key].length) continue;

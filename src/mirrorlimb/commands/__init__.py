@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import argparse
-from typing import Any
+from collections.abc import Coroutine
+from typing import Any, TypeVar
+
+T = TypeVar("T")
 
 
 def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
@@ -25,3 +28,21 @@ def overrides_from_args(args: argparse.Namespace) -> dict[str, Any]:
         if value is not None:
             out[dotted] = value
     return out
+
+
+def run_loop(cfg: Any, main: Coroutine[Any, Any, T]) -> T:
+    """Run ``main`` on the event loop ``cfg.server.event_loop`` names (uvloop when installed,
+    else asyncio's own, said once in the log)."""
+    import asyncio
+    import logging
+
+    factory = None
+    if cfg.server.event_loop == "uvloop":
+        try:
+            import uvloop
+        except ImportError:
+            logging.getLogger(__name__).info("uvloop is not installed: asyncio's event loop")
+        else:
+            factory = uvloop.new_event_loop
+    with asyncio.Runner(loop_factory=factory) as runner:
+        return runner.run(main)

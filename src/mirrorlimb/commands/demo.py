@@ -20,7 +20,7 @@ import multiprocessing
 from typing import Any
 
 from mirrorlimb import config
-from mirrorlimb.commands import overrides_from_args
+from mirrorlimb.commands import overrides_from_args, run_loop
 from mirrorlimb.errors import MirrorlimbError
 from mirrorlimb.synthetic.operator import OperatorReport
 
@@ -158,7 +158,7 @@ def run(args: argparse.Namespace) -> int:
         **overrides_from_args(args),
     }
     cfg = config.load(args.config, overrides)
-    summary = asyncio.run(run_demo(cfg, hands=not args.no_hands))
+    summary = run_loop(cfg, run_demo(cfg, hands=not args.no_hands))
     if args.json:
         print(json.dumps(summary, indent=2, default=str))
     else:

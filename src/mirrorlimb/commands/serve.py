@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import asyncio
 import logging
 
 from mirrorlimb import config
-from mirrorlimb.commands import overrides_from_args
+from mirrorlimb.commands import overrides_from_args, run_loop
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -28,4 +27,4 @@ def run(args: argparse.Namespace) -> int:
     )
     cfg = config.load(args.config, overrides_from_args(args))
     daemon = Daemon(cfg, viewer=args.viewer, record_on_start=args.record)
-    return asyncio.run(daemon.run())
+    return run_loop(cfg, daemon.run())
