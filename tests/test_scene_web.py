@@ -139,3 +139,31 @@ async def test_rate_zero_serves_no_scene(g1: Robot, tmp_path: Path) -> None:
             assert r.status == 404
     finally:
         await d.shutdown()
+
+
+async def test_observers_get_poses_at_their_rate_and_the_controller_at_the_full_rate(
+    daemon: Daemon, http: aiohttp.ClientSession
+) -> None:
+    got: dict[str, list[Any]] = {"controller": [], "observer": []}
+    clients = {k: socketio.AsyncClient(http_session=http, reconnection=False) for k in got}
+    for name, c in clients.items():  # the first to connect is the controller
+        c.on("scene-poses", lambda m, name=name: got[name].append(m))
+        await c.connect(_base(daemon), auth={"token": TOKEN}, transports=["websocket"])
+    assert daemon.web is not None and daemon.scene is not None
+    assert daemon.web.controller_sid == clients["controller"].get_sid()
+    try:
+        for c in clients.values():
+            await c.emit("scene-subscribe")
+        await asyncio.sleep(0.3)
+        got["controller"].clear()
+        got["observer"].clear()
+        await asyncio.sleep(2.0)
+        every = daemon.scene.observer_every
+        assert every == 4  # 60 Hz / 15 Hz
+        n_ctl, n_obs = len(got["controller"]), len(got["observer"])
+        assert n_ctl >= 90, n_ctl  # ~120 at 60 Hz, with room for a loaded machine
+        assert n_ctl / (every + 1) <= n_obs <= n_ctl / (every - 1), (n_ctl, n_obs)
+        assert daemon.status()["scene"]["observer_rate_hz"] == 15.0
+    finally:
+        for c in clients.values():
+            await c.disconnect()

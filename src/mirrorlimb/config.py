@@ -86,6 +86,13 @@ class ServerConfig:
     scene_rate_hz: float = _f(
         60.0, lo=0.0, hi=240.0, doc="scene body poses sent to the page per second; 0 = no scene"
     )
+    observer_scene_rate_hz: float = _f(
+        15.0,
+        lo=1.0,
+        hi=240.0,
+        doc="scene poses and targets per second to pages other than the controller "
+        "(observers); the controller's page gets scene_rate_hz",
+    )
     scene_max_triangles: int = _f(
         100_000, lo=1000, hi=5_000_000, doc="triangle budget of the scene GLB sent to the page"
     )

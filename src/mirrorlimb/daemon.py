@@ -472,6 +472,7 @@ class Daemon:
             export,
             self.scene_poses,
             rate_hz=cfg.server.scene_rate_hz,
+            observer_rate_hz=cfg.server.observer_scene_rate_hz,
             extra_info={
                 "robot": self.robot.name,
                 "motion_scale": self.pipeline.motion_scale,

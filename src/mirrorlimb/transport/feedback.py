@@ -129,6 +129,10 @@ class FeedbackChannel(SenderTask):
             "camera_viewers": len(self._camera_sids),
         }
 
+    async def _emit_scene(self, event: str, data: Any, observers: bool) -> None:
+        if await self.scene.emit(event, data, observers=observers):
+            self.sent[event] += 1
+
     async def _emit(self, event: str, data: Any, room: str = ROOM) -> None:
         await self.scene.web.sio.emit(event, data, room=room)
         self.sent[event] += 1
@@ -136,6 +140,8 @@ class FeedbackChannel(SenderTask):
     async def _sender(self) -> None:
         period_s = 1.0 / TARGETS_RATE_HZ
         hud_every = max(1, round(TARGETS_RATE_HZ / HUD_RATE_HZ))
+        observer_rate = self.scene.rate_hz / self.scene.observer_every
+        observer_every = max(1, round(TARGETS_RATE_HZ / min(TARGETS_RATE_HZ, observer_rate)))
         loop = asyncio.get_running_loop()
         next_t = loop.time()
         last_seq = 0
@@ -162,12 +168,12 @@ class FeedbackChannel(SenderTask):
                 self._haptics.clear()
                 continue
             try:
-                while self._haptics:
+                while self._haptics:  # the operator's controllers only
                     side, kind = self._haptics.popleft()
-                    await self._emit(EVENT_HAPTIC, {"side": side, "kind": kind})
+                    await self._emit_scene(EVENT_HAPTIC, {"side": side, "kind": kind}, False)
                 last_seq, msg = self.encode_targets(last_seq)
-                if msg is not None:
-                    await self._emit(EVENT_TARGETS, msg)
+                if msg is not None:  # observers at their scene rate
+                    await self._emit_scene(EVENT_TARGETS, msg, step % observer_every == 0)
                 if step % hud_every == 0:
                     await self._emit(EVENT_HUD, self._hud_state())
             except Exception:

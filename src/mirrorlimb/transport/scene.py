@@ -82,6 +82,7 @@ class SceneChannel(SenderTask):
         poses: BodyPoses,
         *,
         rate_hz: float,
+        observer_rate_hz: float | None = None,
         extra_info: Mapping[str, Any] | None = None,
         wall_ms: Callable[[], float] = lambda: time.time() * 1e3,
     ) -> None:
@@ -93,6 +94,8 @@ class SceneChannel(SenderTask):
         self.export = export
         self.poses = poses
         self.rate_hz = rate_hz
+        # observers (every page but the controller's) get every n-th message
+        self.observer_every = max(1, round(rate_hz / (observer_rate_hz or rate_hz)))
         self._wall_ms = wall_ms
         self._encoder = pose_stream.PoseEncoder(poses.n)
         self._pos = np.zeros((poses.n, 3))
@@ -115,6 +118,22 @@ class SceneChannel(SenderTask):
         # Socket.IO leaves rooms by itself on disconnect; the set only mirrors the room.
         web_server.disconnect_hooks.append(self._subscribers.discard)
 
+    async def emit(self, event: str, data: Any, *, observers: bool = True) -> int:
+        """Send ``event`` to the subscribed controller page, and to the subscribed observers
+        when ``observers``; returns how many clients it went to."""
+        subs = self._subscribers
+        ctl = self.web.controller_sid
+        sio = self.web.sio
+        n = 0
+        if ctl is not None and ctl in subs:
+            await sio.emit(event, data, to=ctl)
+            n = 1
+        others = len(subs) - n
+        if observers and others > 0:
+            await sio.emit(event, data, room=ROOM, skip_sid=ctl)
+            n += others
+        return n
+
     @property
     def subscribers(self) -> int:
         """How many clients are in the scene room."""
@@ -131,6 +150,7 @@ class SceneChannel(SenderTask):
             "bytes": self.bytes_sent,
             "message_bytes": pose_stream.message_bytes(self.poses.n),
             "rate_hz": self.rate_hz,
+            "observer_rate_hz": self.rate_hz / self.observer_every,
             "triangles": self.export.triangles,
             "glb_bytes": len(self.export.glb),
         }
@@ -162,12 +182,14 @@ class SceneChannel(SenderTask):
         loop = asyncio.get_running_loop()
         next_t = loop.time()
         last_seq = 0
+        step = 0
         while True:
             next_t += period_s
             delay = next_t - loop.time()
             if delay < -period_s:  # fell behind (a stalled loop): restart the grid
                 next_t = loop.time()
             await asyncio.sleep(max(0.0, delay))
+            step += 1
             if not self._subscribers:
                 continue
             pacer = self.web.pacer
@@ -177,9 +199,9 @@ class SceneChannel(SenderTask):
                 last_seq, msg = self.encode_latest(last_seq)
                 if msg is None:
                     continue
-                await self.web.sio.emit(EVENT_POSES, msg, room=ROOM)
+                to = await self.emit(EVENT_POSES, msg, observers=step % self.observer_every == 0)
             except Exception:
                 log.exception("scene-poses send failed")
                 continue
             self.sent += 1
-            self.bytes_sent += len(msg) * len(self._subscribers)
+            self.bytes_sent += len(msg) * to
