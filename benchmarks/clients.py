@@ -400,6 +400,7 @@ async def run(
         obs = await asyncio.create_subprocess_exec(
             sys.executable, here, "--observers-proc", str(port), ca, str(n_observers),
             stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE,
+            preexec_fn=_load_generator,
         )  # fmt: skip
         procs.append(obs)
         t_obs = time.perf_counter()
@@ -415,7 +416,7 @@ async def run(
             name = "storm" if k == 0 else f"storm_{k + 1}"
             storm = await asyncio.create_subprocess_exec(
                 sys.executable, here, "--storm-proc", str(port), ca, str(storm_hz), str(STORM_S),
-                stdout=asyncio.subprocess.PIPE,
+                stdout=asyncio.subprocess.PIPE, preexec_fn=_load_generator,
             )  # fmt: skip
             procs.append(storm)
             await _line(storm, 30.0)  # "go"
@@ -497,8 +498,28 @@ async def main_async(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
+#: nice value of the observer and storm processes (--load-nice): they stand for other devices,
+#: and on this one machine they would otherwise take the controller process's CPU (it stands
+#: for the headset, a device of its own)
+LOAD_NICE = 10
+
+
+def _set_load_nice(nice: int) -> None:
+    global LOAD_NICE
+    LOAD_NICE = nice
+
+
+def _load_generator() -> None:
+    if LOAD_NICE > 0:
+        os.nice(LOAD_NICE)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument(
+        "--loop", choices=("uvloop", "asyncio"), default="uvloop",
+        help="the daemon's event loop (serve's default: uvloop)",
+    )  # fmt: skip
     ap.add_argument("--quick", action="store_true", help="3 s windows instead of 15 s")
     ap.add_argument("--robot", default="g1_dex")
     ap.add_argument("--observers", type=int, default=50)
@@ -506,11 +527,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--storms", type=int, default=2, help="storms one after the other (RSS after each)"
     )
+    ap.add_argument(
+        "--load-nice", type=int, default=10,
+        help="nice value of the observer and storm processes (0: as this one)",
+    )  # fmt: skip
     ap.add_argument("--observers-proc", nargs=3, metavar=("PORT", "CA", "N"),
                     help=argparse.SUPPRESS)  # fmt: skip
     ap.add_argument("--storm-proc", nargs=4, metavar=("PORT", "CA", "HZ", "S"),
                     help=argparse.SUPPRESS)  # fmt: skip
     args = ap.parse_args(argv)
+    _set_load_nice(args.load_nice)
     if args.observers_proc:
         port, ca, n = args.observers_proc
         asyncio.run(_observers(int(port), ca, int(n)))
@@ -519,7 +545,15 @@ def main(argv: list[str] | None = None) -> int:
         port, ca, hz, secs = args.storm_proc
         asyncio.run(_storm(int(port), ca, float(hz), float(secs)))
         return 0
-    print(json.dumps(asyncio.run(main_async(args)), indent=1))
+    from mirrorlimb import config
+    from mirrorlimb.commands import run_loop
+
+    # the daemon on the event loop `mirrorlimb serve` runs (uvloop; --loop asyncio: asyncio's)
+    cfg = config.load(overrides={"server.event_loop": args.loop})
+    result = run_loop(cfg, main_async(args))
+    result["event_loop"] = args.loop
+    result["load_generator_nice"] = LOAD_NICE
+    print(json.dumps(result, indent=1))
     return 0
 
 

@@ -748,6 +748,10 @@ async def main_async(quick: bool, robot_name: str, profile: bool = False) -> dic
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument(
+        "--loop", choices=("uvloop", "asyncio"), default="uvloop",
+        help="the daemon's event loop (serve's default: uvloop)",
+    )  # fmt: skip
     ap.add_argument("--quick", action="store_true", help="3 s windows instead of 15 s")
     ap.add_argument("--robot", default="g1_dex", help="robot with two arms and two hands")
     ap.add_argument(
@@ -767,7 +771,13 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     global ON_INPUT
     ON_INPUT = not args.no_on_input
-    result = asyncio.run(main_async(args.quick, args.robot, args.profile))
+    from mirrorlimb import config
+    from mirrorlimb.commands import run_loop
+
+    # the daemon on the event loop `mirrorlimb serve` runs (uvloop; --loop asyncio: asyncio's)
+    cfg = config.load(overrides={"server.event_loop": args.loop})
+    result = run_loop(cfg, main_async(args.quick, args.robot, args.profile))
+    result["event_loop"] = args.loop
     print(json.dumps(result, indent=1))
     return 0
 

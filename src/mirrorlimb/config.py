@@ -146,6 +146,14 @@ class ControlConfig:
     stale_timeout_ms: float = _f(
         150.0, lo=10.0, hi=5000.0, doc="an input stream older than this holds the robot"
     )
+    gil_switch_interval_ms: float = _f(
+        1.0,
+        lo=0.0,
+        hi=100.0,
+        doc="sys.setswitchinterval while the daemon runs: how long another thread may hold "
+        "Python's interpreter lock once the control thread wants it (Python's default is 5; "
+        "0 = leave it)",
+    )
     on_input: bool = _f(
         True,
         doc="commands on input arrival: a fresh sample is taken through the control stages "

@@ -371,6 +371,7 @@ class Daemon:
         self.cert: tls.CertInfo | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop: asyncio.Event | None = None
+        self._switch_interval_s: float | None = None  # Python's, while the daemon changed it
         self._robot_state: dict[str, Any] = {}
         self._viewer = Viewer()
         self.url = ""
@@ -386,6 +387,11 @@ class Daemon:
         self._loop = asyncio.get_running_loop()
         if self._stop is None:
             self._stop = asyncio.Event()
+        interval_ms = self.cfg.control.gil_switch_interval_ms
+        if interval_ms > 0 and self._switch_interval_s is None:
+            # a control step woken by input waits at most this for the interpreter lock
+            self._switch_interval_s = sys.getswitchinterval()
+            sys.setswitchinterval(interval_ms / 1e3)
         self._isolate_control_cpu()
         try:
             await self._start()
@@ -593,10 +599,14 @@ class Daemon:
         self._restore_cpus()
 
     def _restore_cpus(self) -> None:
-        """Give this (the caller's) thread back the CPUs it had before start (idempotent)."""
+        """Give this (the caller's) thread back the CPUs it had before start, and the process
+        its interpreter-lock switch interval (idempotent)."""
         if self._cpus_before is not None:
             priority.set_current_thread_cpus(self._cpus_before)
             self._cpus_before = None
+        if self._switch_interval_s is not None:
+            sys.setswitchinterval(self._switch_interval_s)
+            self._switch_interval_s = None
 
     # -- events and API -------------------------------------------------------------------------
 
