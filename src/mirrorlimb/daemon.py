@@ -81,7 +81,9 @@ class ControlLoop:
     still uses its own time, and when the loop falls more than one period behind it skips to the
     next grid point and counts the skipped ticks (``overruns``), so physics never runs faster
     than real time to catch up. Durations (whole tick and per stage) are kept for the last
-    ``window`` ticks for status and benchmarks.
+    ``window`` ticks for status and benchmarks. ``overruns_2x`` counts the ticks that ended more
+    than two periods after the grid point they were due at (start lateness, skipped ticks
+    included, plus the tick's own duration): the control lag an operator could feel.
     """
 
     def __init__(
@@ -112,6 +114,7 @@ class ControlLoop:
         self.stage_ns: dict[str, deque[int]] = {s: deque(maxlen=window) for s in STAGES}
         self.lateness_ns: deque[int] = deque(maxlen=window)
         self.overruns = 0
+        self.overruns_2x = 0
         self.ticks = 0
         self.errors = 0
         self.start_ns = 0
@@ -198,7 +201,10 @@ class ControlLoop:
                 if self._pace:
                     self.pacer.tick_finished(next_ns)
                 continue
-            self.durations_ns.append(time.perf_counter_ns() - t0)
+            duration_ns = time.perf_counter_ns() - t0
+            self.durations_ns.append(duration_ns)
+            if behind + duration_ns > 2 * period:
+                self.overruns_2x += 1
             for s in STAGES:
                 self.stage_ns[s].append(info.stage_ns[s])
             self.ticks += 1
@@ -222,6 +228,7 @@ class ControlLoop:
             "cpu": self.cpu,
             "ticks": self.ticks,
             "overruns": self.overruns,
+            "overruns_2x": self.overruns_2x,
             "errors": self.errors,
             "tick_ms_p50": round(_pct(d, 50), 3),
             "tick_ms_p99": round(_pct(d, 99), 3),
