@@ -382,7 +382,7 @@ class Daemon:
         gc.freeze()
         self.control.start()
         if self.record_on_start:
-            await asyncio.to_thread(self._record_action, "start")
+            self._record_action("start")  # on the event loop: see _api_record
         self._banner()
 
     def _write_access_file(self) -> None:
@@ -561,6 +561,9 @@ class Daemon:
             Event.RECORD_STOP: "stop",
             Event.RECORD_DISCARD: "discard",
         }[event]
+        if action == "start":  # on the event loop: see _api_record
+            loop.call_soon_threadsafe(self._button_record, action)
+            return
         loop.call_soon_threadsafe(lambda: loop.run_in_executor(None, self._button_record, action))
 
     def _button_record(self, action: str) -> None:
@@ -630,6 +633,14 @@ class Daemon:
         log.info("episode saved: %s", path)
 
     async def _api_record(self, action: str) -> dict[str, Any]:
+        if action == "start":
+            # An episode starts on the event loop, which takes in every input payload: none is
+            # counted in the hub between the episode's ingest count (its replay base) and the
+            # recorder accepting /input/raw. From a worker thread the payloads taken in while
+            # the file opened were counted and not recorded, and the episode replayed shifted
+            # by them (benchmarks/soak.py found it; the file open blocks the loop ~ms, as it
+            # already blocks the control thread).
+            return self._record_action(action)
         return await asyncio.to_thread(self._record_action, action)
 
     def _api_reset(self, seed: int | None) -> dict[str, Any]:
