@@ -1,0 +1,132 @@
+"""The quick soak (benchmarks/soak.py --quick, 60 s) with loose bounds, and the control loop's
+count of ticks that ended more than two periods late.
+
+The soak runs the real daemon with both input paths from an operator process, rotates episodes,
+reconnects the controller, sends garbage on UDP and Socket.IO and fails one episode's disk (see
+the benchmark's docstring). The test fails on a leak (RSS growth past a loose bound), a lost or
+incomplete episode, an episode that does not replay exactly, a disk failure that is not
+reported or that the next episode does not survive, garbage that is not counted, or a daemon
+that does not answer at the end. It asserts no timings (overruns are the benchmark's figures).
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import pytest
+
+SOAK = Path(__file__).resolve().parents[1] / "benchmarks" / "soak.py"
+#: loose: the 30-minute target is 20 MB; a leak of a payload or a tick's buffers per message
+#: grows by far more than this in 60 s
+RSS_GROWTH_MB_MAX = 60.0
+
+
+def _stage_info() -> Any:
+    from mirrorlimb.control.pipeline import STAGES
+
+    return SimpleNamespace(stage_ns=dict.fromkeys(STAGES, 0))
+
+
+class _ScriptedPipeline:
+    """What ControlLoop needs of a pipeline, on a fake clock: time moves only when the loop
+    waits (by the time it asks to wait) and by ``jump_ns`` during tick ``jump_at`` (a tick
+    that stalls). The loop stops itself after ``n_ticks``."""
+
+    def __init__(self, period_ns: int, jump_at: int, jump_ns: int, n_ticks: int) -> None:
+        self.period_ns = period_ns
+        self.now_ns = 10**12
+        self.ticks = 0
+        self._jump_at, self._jump_ns, self._n = jump_at, jump_ns, n_ticks
+        self._info = _stage_info()
+        self.stop = threading.Event()
+
+    def clock_ns(self) -> int:
+        return self.now_ns
+
+    def wait(self, timeout_s: float) -> bool:  # the loop's stop event, waiting on fake time
+        self.now_ns += round(timeout_s * 1e9)
+        return self.stop.is_set()
+
+    def tick(self, t_ns: int, started_ns: int | None = None) -> Any:
+        if self.ticks == self._jump_at:
+            self.now_ns += self._jump_ns
+        self.ticks += 1
+        if self.ticks == self._n:
+            self.stop.set()
+        return self._info
+
+
+@pytest.mark.parametrize(
+    ("jump_s", "late_2x", "skipped"),
+    # a 1 s period: the next tick due 0.5 s, 1.5 s, 2.5 s ago (what the real clock adds
+    # to a tick's duration on a busy machine is far below these margins)
+    [(0.0, 0, 0), (1.5, 0, 0), (2.5, 0, 1), (3.5, 1, 2)],
+)
+def test_overruns_2x_counts_ticks_more_than_two_periods_late(
+    jump_s: float, late_2x: int, skipped: int
+) -> None:
+    from mirrorlimb.daemon import ControlLoop
+
+    p = _ScriptedPipeline(1_000_000_000, jump_at=5, jump_ns=round(jump_s * 1e9), n_ticks=15)
+    loop = ControlLoop(p, clock_ns=p.clock_ns)  # type: ignore[arg-type]
+    # the loop waits on its stop event: here one that waits on the fake clock
+    loop._stop = SimpleNamespace(wait=p.wait, is_set=p.stop.is_set, set=p.stop.set)  # type: ignore[assignment]
+    loop.start()
+    assert p.stop.wait(10.0)
+    loop.stop()
+    assert p.ticks == 15
+    assert loop.overruns_2x == late_2x
+    assert loop.overruns == skipped
+    assert loop.snapshot(p.now_ns)["overruns_2x"] == late_2x
+
+
+@pytest.mark.slow
+def test_quick_soak() -> None:
+    proc = subprocess.run(
+        [sys.executable, str(SOAK), "--quick"], capture_output=True, text=True, timeout=300
+    )
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    r = json.loads(proc.stdout)
+    s = r["summary"]
+    detail = json.dumps({k: r[k] for k in ("summary", "episodes", "failed_disk")}, indent=1)
+
+    # the daemon took all of it and still answers
+    assert s["alive_at_end"] and s["control_errors"] == 0, detail
+    sent = r["injected"]
+    assert sent["controller_connections"] >= 3 and sent["rotations"] >= 3, sent
+
+    # no episode lost, every episode whose disk was fine complete and exact on replay
+    assert s["episodes_started"] >= 3 and s["episodes_lost"] == 0 and not r["lost"], detail
+    good = [e for e in r["episodes"] if e["file"] != r["failed_disk"]["episode"]["file"]]
+    assert len(good) == s["episodes_started"] - 1, detail
+    for ep in good:
+        assert ep["complete"] and ep["recorder_drops"] == 0, ep
+        rp = ep["replay"]
+        assert rp["ok"] and rp["max_abs_diff_rad"] == 0.0 and rp["starved_ticks"] == 0, ep
+        assert rp["ticks"] > 500 and rp["raw_payloads"] > 500, ep
+    # the arms were engaged in the episodes (or the replays would check nothing moving)
+    assert s["episodes_both_arms_engaged"] >= s["episodes_started"] - 1, detail
+
+    # the failing disk: reported through the API, the daemon went on, the next episode recorded
+    fd = r["failed_disk"]
+    assert fd["error"] and ("No space left" in fd["error"] or "too large" in fd["error"]), fd
+    assert fd["api_state_before_stop"] == "error" and fd["control_alive"], fd
+    assert fd["episode"]["exists"] and not fd["episode"]["complete"], fd
+    names = [e["file"] for e in r["episodes"]]
+    assert names.index(fd["episode"]["file"]) < len(names) - 1, "no episode after the failure"
+
+    # no leak
+    assert r["rss"]["growth_mb"] is not None and r["rss"]["growth_mb"] < RSS_GROWTH_MB_MAX, r["rss"]
+
+    # the garbage was counted by reason, on every path it was sent to
+    drops = r["drops"]["streams"]
+    assert drops["udp_hand"].get("bad_length", 0) > 0 and drops["udp_hand"].get("bad_tag", 0) > 0
+    for reason in ("bad_json", "bad_type", "bad_quaternion", "too_large"):
+        assert drops["webxr_handle"].get(reason, 0) > 0, (reason, drops)
+    assert sum(drops["webxr_hand"].values()) > 0, drops
