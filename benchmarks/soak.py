@@ -511,13 +511,23 @@ def _drops(status: Mapping[str, Any]) -> dict[str, Any]:
 async def run_soak(
     plan: Plan, robot_name: str, fail_mode: str, root: Path, keep: str | None = None
 ) -> dict[str, Any]:
+    """The soak of ``plan``; episodes in ``root`` (copied to ``keep``)."""
+    disk = FailingDisk(root, "none" if plan.fail_episode == 0 else fail_mode)
+    try:  # unmounted whatever happens
+        return await _soak(plan, robot_name, disk, root, keep)
+    finally:
+        disk.close()
+
+
+async def _soak(
+    plan: Plan, robot_name: str, disk: FailingDisk, root: Path, keep: str | None
+) -> dict[str, Any]:
     from mirrorlimb import config
     from mirrorlimb.daemon import Daemon
     from mirrorlimb.robots import load_robot
     from mirrorlimb.synthetic.operator import DaemonApi
 
     robot = load_robot(robot_name)
-    disk = FailingDisk(root, "none" if plan.fail_episode == 0 else fail_mode)
     cfg = config.load(
         overrides={
             "robot": robot.name,
@@ -581,16 +591,13 @@ async def run_soak(
             with contextlib.suppress(asyncio.CancelledError):
                 await t
         await d.shutdown()
-    try:
-        started = [Path(e["file"]) for e in client_out["episodes"] if e["start"].get("ok")]
-        checks = [await asyncio.to_thread(_check_episode, p) for p in started]
-        if keep:
-            Path(keep).mkdir(parents=True, exist_ok=True)
-            for p in started:
-                if p.exists():
-                    shutil.copy2(p, Path(keep) / p.name)
-    finally:
-        disk.close()
+    started = [Path(e["file"]) for e in client_out["episodes"] if e["start"].get("ok")]
+    checks = [await asyncio.to_thread(_check_episode, p) for p in started]
+    if keep:
+        Path(keep).mkdir(parents=True, exist_ok=True)
+        for p in started:
+            if p.exists():
+                shutil.copy2(p, Path(keep) / p.name)
     failed_name = Path(failed["file"]).name if "file" in failed else None
     good = [c for c in checks if c["file"] != failed_name]
     lost = [c["file"] for c in good if not (c.get("exists") and c.get("complete"))]
