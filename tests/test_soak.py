@@ -1,5 +1,6 @@
-"""The quick soak (benchmarks/soak.py --quick, 60 s) with loose bounds, and the control loop's
-count of ticks that ended more than two periods late.
+"""The quick soak (benchmarks/soak.py --quick, 60 s) with loose bounds; what it found (an
+episode's input recorded from its very start); the control loop's count of ticks that ended
+more than two periods late.
 
 The soak runs the real daemon with both input paths from an operator process, rotates episodes,
 reconnects the controller, sends garbage on UDP and Socket.IO and fails one episode's disk (see
@@ -11,15 +12,27 @@ that does not answer at the end. It asserts no timings (overruns are the benchma
 
 from __future__ import annotations
 
+import asyncio
+import io
 import json
+import socket
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
+import orjson
 import pytest
+
+from mirrorlimb import config
+from mirrorlimb.daemon import Daemon
+from mirrorlimb.episodes.reader import EpisodeReader, read_metadata
+from mirrorlimb.robots import Robot
+from mirrorlimb.synthetic.hand import SyntheticHandSender
+from support import loopback_overrides
 
 SOAK = Path(__file__).resolve().parents[1] / "benchmarks" / "soak.py"
 #: loose: the 30-minute target is 20 MB; a leak of a payload or a tick's buffers per message
@@ -84,6 +97,64 @@ def test_overruns_2x_counts_ticks_more_than_two_periods_late(
     assert loop.overruns_2x == late_2x
     assert loop.overruns == skipped
     assert loop.snapshot(p.now_ns)["overruns_2x"] == late_2x
+
+
+def _send_hands(port: int, token: str, stop: threading.Event) -> None:
+    """Valid hand packets at ~200 Hz from a thread of its own (they reach the daemon's socket
+    whatever its event loop is doing)."""
+    sender = SyntheticHandSender(token=token)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        t0 = time.monotonic()
+        while not stop.is_set():
+            for pkt in sender.packets(time.monotonic() - t0, time.monotonic_ns()):
+                sock.sendto(pkt, ("127.0.0.1", port))
+            time.sleep(0.005)
+
+
+async def test_an_episode_records_every_payload_its_ingest_count_covers(
+    g1: Robot, tmp_path: Path
+) -> None:
+    """Replay's base is the hub's ingest count in the start metadata: every sample counted after
+    it must come from a payload in /input/raw. The episode file here takes 0.3 s to open while
+    hand packets keep arriving (what a busy machine does to the few ms it takes); before the
+    fix the packets taken in meanwhile were counted and not recorded, and the episode replayed
+    shifted by them."""
+    overrides = loopback_overrides(tmp_path / "rec", **{"record.camera_rate_hz": 0.0})
+    d = Daemon(config.load(overrides=overrides), robot=g1, out=io.StringIO())
+    await d.start()
+    stop = threading.Event()
+    files = []
+    try:
+        assert d.udp is not None
+        opener = d.recorder._opener
+
+        def slow_open(path: Path) -> Any:
+            time.sleep(0.3)
+            return opener(path)
+
+        d.recorder._opener = slow_open
+        thread = threading.Thread(target=_send_hands, args=(d.udp.port, d.token, stop))
+        thread.start()
+        while d.hub.ingest_count < 20:
+            await asyncio.sleep(0.02)
+        for _ in range(2):
+            assert (await d._api_record("start"))["ok"]
+            await asyncio.sleep(0.5)
+            files.append(Path((await d._api_record("stop"))["file"]))
+    finally:
+        stop.set()
+        await d.shutdown()
+    for path in files:
+        base = int(json.loads(read_metadata(path)["initial_state"])["ingest_count"])
+        raw = counted = 0
+        for topic, _, data in EpisodeReader(path).messages({"/input/raw", "/command/joints"}):
+            if topic == "/input/raw":
+                raw += 1
+            else:
+                counted = int(orjson.loads(data)["ingest_count"]) - base
+        # each valid packet is one sample; packets after the last tick make raw the larger
+        assert counted > 50, (path.name, counted)
+        assert raw >= counted, (path.name, raw, counted)
 
 
 @pytest.mark.slow
