@@ -405,6 +405,7 @@ async def _disk_watch(d: Any, disk: FailingDisk, plan: Plan, out: dict[str, Any]
                 out["error"] = err
                 out["error_after_s"] = round(time.monotonic() - t_fail, 2)
                 out["control_alive"] = d.control.running
+            if err or not rec.recording:  # reported, or the episode ended before a write
                 disk.heal()
 
 
