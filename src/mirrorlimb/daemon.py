@@ -81,7 +81,9 @@ class ControlLoop:
     still uses its own time, and when the loop falls more than one period behind it skips to the
     next grid point and counts the skipped ticks (``overruns``), so physics never runs faster
     than real time to catch up. Durations (whole tick and per stage) are kept for the last
-    ``window`` ticks for status and benchmarks.
+    ``window`` ticks for status and benchmarks. ``overruns_2x`` counts the ticks that ended more
+    than two periods after the grid point they were due at (start lateness, skipped ticks
+    included, plus the tick's own duration): the control lag an operator could feel.
     """
 
     def __init__(
@@ -114,6 +116,7 @@ class ControlLoop:
         self.stage_ns: dict[str, deque[int]] = {s: deque(maxlen=window) for s in STAGES}
         self.lateness_ns: deque[int] = deque(maxlen=window)
         self.overruns = 0
+        self.overruns_2x = 0
         self.ticks = 0
         self.errors = 0
         self.start_ns = 0
@@ -216,7 +219,10 @@ class ControlLoop:
                 if self._pace:
                     self.pacer.tick_finished(next_ns)
                 continue
-            self.durations_ns.append(time.perf_counter_ns() - t0)
+            duration_ns = time.perf_counter_ns() - t0
+            self.durations_ns.append(duration_ns)
+            if behind + duration_ns > 2 * period:
+                self.overruns_2x += 1
             for s in STAGES:
                 self.stage_ns[s].append(info.stage_ns[s])
             self.ticks += 1
@@ -275,6 +281,7 @@ class ControlLoop:
             "cpu": self.cpu,
             "ticks": self.ticks,
             "overruns": self.overruns,
+            "overruns_2x": self.overruns_2x,
             "errors": self.errors,
             "tick_ms_p50": round(_pct(d, 50), 3),
             "tick_ms_p99": round(_pct(d, 99), 3),
@@ -443,7 +450,7 @@ class Daemon:
         gc.freeze()
         self.control.start()
         if self.record_on_start:
-            await asyncio.to_thread(self._record_action, "start")
+            self._record_action("start")  # on the event loop: see _api_record
         self._banner()
 
     def _write_access_file(self) -> None:
@@ -627,6 +634,9 @@ class Daemon:
             Event.RECORD_STOP: "stop",
             Event.RECORD_DISCARD: "discard",
         }[event]
+        if action == "start":  # on the event loop: see _api_record
+            loop.call_soon_threadsafe(self._button_record, action)
+            return
         loop.call_soon_threadsafe(lambda: loop.run_in_executor(None, self._button_record, action))
 
     def _button_record(self, action: str) -> None:
@@ -696,6 +706,14 @@ class Daemon:
         log.info("episode saved: %s", path)
 
     async def _api_record(self, action: str) -> dict[str, Any]:
+        if action == "start":
+            # An episode starts on the event loop, which takes in every input payload: none is
+            # counted in the hub between the episode's ingest count (its replay base) and the
+            # recorder accepting /input/raw. From a worker thread the payloads taken in while
+            # the file opened were counted and not recorded, and the episode replayed shifted
+            # by them (benchmarks/soak.py found it; the file open blocks the loop ~ms, as it
+            # already blocks the control thread).
+            return self._record_action(action)
         return await asyncio.to_thread(self._record_action, action)
 
     def _api_reset(self, seed: int | None) -> dict[str, Any]:
