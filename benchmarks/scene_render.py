@@ -192,11 +192,17 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 if args.page_eval:
                     page.evaluate(args.page_eval)
                 time.sleep(args.warmup)
+                if args.trace:
+                    page.evaluate("window.__scene.traceMarks = true")
+                    browser.start_tracing(
+                        page=page, categories=["devtools.timeline", "blink.user_timing"]
+                    )
                 page.evaluate("window.__scene.resetStats()")
                 sent0, bytes0 = scene.sent, scene.bytes_sent
                 t0 = time.monotonic()
                 time.sleep(args.seconds)
                 summary = page.evaluate("window.__scene.summary()")
+                trace = animation_frames(browser.stop_tracing()) if args.trace else None
                 elapsed = time.monotonic() - t0
                 sent1, bytes1 = scene.sent, scene.bytes_sent
                 browser.close()
@@ -218,6 +224,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 "xr_frame_rate_hz": round(summary["frames"] / elapsed, 1),
                 "js_ms_per_frame_p50": _r(summary["frame_ms_p50"]),
                 "js_ms_per_frame_p99": _r(summary["frame_ms_p99"]),
+                "js_cpu_ms_per_frame": trace,
                 "js_ms_by_phase_p50": {k: _r(v) for k, v in summary["phase_ms_p50"].items()},
                 "js_ms_by_phase_p99": {k: _r(v) for k, v in summary["phase_ms_p99"].items()},
                 "slowest_frames_ms": [{k: _r(v) for k, v in f.items()} for f in summary["slowest"]],
@@ -238,6 +245,52 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             }
         finally:
             dt.close()
+
+
+def animation_frames(trace: bytes) -> dict[str, Any] | None:
+    """From a chromium trace (``devtools.timeline``, ``blink.user_timing``): the animation-frame
+    callbacks (``FireAnimationFrame``) that ran an XR frame (they hold the page's
+    ``mirrorlimb-xr-frame`` mark; each wraps the emulator's frame work and the page's XR frame
+    callback, so it bounds the page's own from above) as wall time (``dur``) and the main
+    thread's CPU time (``tdur``), ms, p50/p99.
+
+    CPU time is what the JavaScript costs; wall time adds the moments the thread waited for a
+    CPU (here: the software GPU's threads, which a headset runs on its GPU)."""
+    import numpy as np
+
+    events = json.loads(trace).get("traceEvents", [])
+    marks = sorted(
+        (e["ts"], e.get("tid")) for e in events if e.get("name") == "mirrorlimb-xr-frame"
+    )
+    fired = sorted(
+        (e for e in events if e.get("name") == "FireAnimationFrame" and e.get("ph") == "X"),
+        key=lambda e: e["ts"],
+    )
+    # the callbacks that hold an XR frame's mark (the page's other animation frames do not)
+    frames = []
+    i = 0
+    for e in fired:
+        end = e["ts"] + e.get("dur", 0)
+        while i < len(marks) and marks[i][0] < e["ts"]:
+            i += 1
+        if i < len(marks) and marks[i][0] <= end and marks[i][1] == e.get("tid"):
+            frames.append(e)
+    if not frames:
+        return None
+    wall = np.array([e.get("dur", 0) for e in frames], dtype=np.float64) / 1e3
+    cpu = np.array([e.get("tdur", e.get("dur", 0)) for e in frames], dtype=np.float64) / 1e3
+
+    def pct(a: Any, q: float) -> float:
+        return round(float(np.percentile(a, q)), 2)
+
+    return {
+        "frames": len(frames),
+        "cpu_ms_p50": pct(cpu, 50),
+        "cpu_ms_p99": pct(cpu, 99),
+        "cpu_ms_max": round(float(cpu.max()), 2),
+        "wall_ms_p50": pct(wall, 50),
+        "wall_ms_p99": pct(wall, 99),
+    }
 
 
 def renice_gpu_process(nice: int, cpu: int | None = None) -> int:
@@ -297,6 +350,12 @@ def main(argv: list[str] | None = None) -> int:
         type=int,
         default=None,
         help="pin chromium's GPU process threads to this CPU (the software GPU off the page's)",
+    )
+    ap.add_argument(
+        "--no-trace",
+        dest="trace",
+        action="store_false",
+        help="skip chromium's trace (the frame callbacks' CPU time)",
     )
     ap.add_argument(
         "--page-eval",

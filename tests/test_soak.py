@@ -62,9 +62,9 @@ class _ScriptedPipeline:
     def clock_ns(self) -> int:
         return self.now_ns
 
-    def wait(self, timeout_s: float) -> bool:  # the loop's stop event, waiting on fake time
+    def wait(self, timeout_s: float) -> bool:  # the loop's wake-up event, on fake time
         self.now_ns += round(timeout_s * 1e9)
-        return self.stop.is_set()
+        return False  # no input woke it: the timeout (the next grid point) passed
 
     def tick(self, t_ns: int, started_ns: int | None = None) -> Any:
         if self.ticks == self._jump_at:
@@ -87,9 +87,11 @@ def test_overruns_2x_counts_ticks_more_than_two_periods_late(
     from mirrorlimb.daemon import ControlLoop
 
     p = _ScriptedPipeline(1_000_000_000, jump_at=5, jump_ns=round(jump_s * 1e9), n_ticks=15)
-    loop = ControlLoop(p, clock_ns=p.clock_ns)  # type: ignore[arg-type]
-    # the loop waits on its stop event: here one that waits on the fake clock
-    loop._stop = SimpleNamespace(wait=p.wait, is_set=p.stop.is_set, set=p.stop.set)  # type: ignore[assignment]
+    loop = ControlLoop(p, clock_ns=p.clock_ns, on_input=False)  # type: ignore[arg-type]
+    # the loop waits for input or the next grid point on its wake-up event: here one that
+    # waits on the fake clock
+    loop._stop = SimpleNamespace(is_set=p.stop.is_set, set=p.stop.set)  # type: ignore[assignment]
+    loop._wake = SimpleNamespace(wait=p.wait, set=lambda: None, clear=lambda: None)  # type: ignore[assignment]
     loop.start()
     assert p.stop.wait(10.0)
     loop.stop()

@@ -179,6 +179,7 @@ export class SceneView {
     sun.position.set(0.5, 2, 1);
     this.scene.add(sun);
     this.floor = null;
+    this.traceMarks = false;
     this.stats = {
       frames: 0,
       frameMs: new Float64Array(STATS_N),
@@ -567,6 +568,8 @@ export class SceneView {
 
   _loop(t, frame) {
     if (!frame) return;
+    // benchmarks: a user-timing mark per XR frame finds this callback in a chromium trace
+    if (this.traceMarks) performance.mark('mirrorlimb-xr-frame');
     const t0 = performance.now();
     if (this.onFrame) this.onFrame(t, frame);
     const t1 = performance.now();
