@@ -706,6 +706,10 @@ def main(argv: list[str] | None = None) -> int:
         help="how one episode's disk fails (auto: tmpfs as root, else rlimit)",
     )
     ap.add_argument("--keep", metavar="DIR", help="copy the episodes here")
+    ap.add_argument(
+        "--loop", choices=("uvloop", "asyncio"), default="uvloop",
+        help="the daemon's event loop (serve's default: uvloop)",
+    )  # fmt: skip
     ap.add_argument("--client", nargs=4, metavar=("PORT", "UDP", "CA", "PLAN"),
                     help=argparse.SUPPRESS)  # fmt: skip
     args = ap.parse_args(argv)
@@ -714,9 +718,15 @@ def main(argv: list[str] | None = None) -> int:
         report = asyncio.run(_client(int(port), int(udp_port), cafile, Plan(**json.loads(plan))))
         print(json.dumps(report, separators=(",", ":")))
         return 0
-    result = asyncio.run(
-        main_async(args.quick, args.minutes, args.robot, args.fail_disk, args.keep)
+    from mirrorlimb import config
+    from mirrorlimb.commands import run_loop
+
+    # the daemon on the event loop `mirrorlimb serve` runs (uvloop; --loop asyncio: asyncio's)
+    cfg = config.load(overrides={"server.event_loop": args.loop})
+    result = run_loop(
+        cfg, main_async(args.quick, args.minutes, args.robot, args.fail_disk, args.keep)
     )
+    result["event_loop"] = args.loop
     print(json.dumps(result, indent=1))
     return 0
 
