@@ -10,6 +10,12 @@ receive time minus the frame's ``timestamp`` (integer Unix ms from ``Date.now()`
 1 ms resolution and reads up to 1 ms high. ``--client python``: a python-socketio client in
 this process plays the page at 90 Hz; latency is measured with the monotonic clock per ``seq``.
 
+``pose_stream`` (unless ``--no-pose-stream``): the other direction, daemon -> page: the real
+daemon (G1, ``server.scene_rate_hz`` 60) streams ``scene-poses`` to a python-socketio
+subscriber; latency = receive wall time minus the message's stamp (the daemon's wall clock
+when it encoded it), same machine; ``benchmarks/scene_render.py`` measures the same to the real
+page in chromium, where the software GPU delays the page's socket messages.
+
 The server runs on 127.0.0.1 in its own event-loop thread; "server CPU" is that thread's CPU
 time (Socket.IO, TLS, decoding, conversion, hub, pings, status polls) divided by frames
 received. Frames produced = frames the client emitted; lost = produced - received after a
@@ -255,6 +261,9 @@ def main() -> int:
     ap.add_argument("--client", choices=("browser", "python"), default=None)
     ap.add_argument("--mode", choices=("controllers", "hands"), default="controllers")
     ap.add_argument("--rate-hz", type=float, default=90.0, help="python client send rate")
+    ap.add_argument(
+        "--no-pose-stream", action="store_true", help="skip the daemon -> page pose stream"
+    )
     args = ap.parse_args()
     duration_s = 10.0 if args.quick else 60.0
     have_browser = (
@@ -273,8 +282,25 @@ def main() -> int:
             result["server_drops"] = dict(stats.drops)
         finally:
             st.close()
+    if not args.no_pose_stream:
+        result["pose_stream"] = pose_stream_latency(5.0 if args.quick else 20.0)
     print(json.dumps(result))
     return 0
+
+
+def pose_stream_latency(seconds: float) -> dict[str, Any]:
+    """Daemon -> page: ``scene_render.py --client python`` (a python-socketio subscriber)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import scene_render
+
+    ns = argparse.Namespace(
+        robot="g1_dex",
+        seconds=seconds,
+        warmup=1.0,
+        max_triangles=ServerConfig().scene_max_triangles,
+    )
+    out: dict[str, Any] = scene_render.run_python(ns)
+    return out
 
 
 if __name__ == "__main__":
