@@ -1,7 +1,7 @@
 """The scene drawn in the headset page: chromium + iwer against a real daemon (TLS, Socket.IO,
 the control loop and MuJoCo), read back from the real three.js renderer.
 
-The robot is the Panda: the rendering path is the G1's (one skinned mesh, merged static
+The robot is the Panda: the rendering path is the G1's (one mesh of every moving body, merged static
 geometry), and its 2.6k triangles let SwiftShader draw the emulated headset at a frame rate
 that keeps the controller stream fresh for the teleop (the G1's 100k triangles render at a few
 frames per second on a shared 2-core machine; benchmarks/scene_render.py measures it).
