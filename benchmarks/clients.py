@@ -356,19 +356,17 @@ async def run(
 
     robot = load_robot(robot_name)
     cfg = config.load(
-        overrides={
-            "robot": robot.name,
-            "server.host": "127.0.0.1",
-            "server.port": 0,
-            "udp.host": "127.0.0.1",
-            "udp.port": 0,
-            "server.token": TOKEN,
-            "record.dir": str(tmp / "rec"),
-            "control.rate_hz": pipeline.RATE_HZ,
-            "teleop.mode_left": "handle",
-            "teleop.mode_right": "handle",
-            "record.camera_rate_hz": 0.0,
-        }
+        overrides=config.loopback_overrides(
+            str(tmp / "rec"),
+            **{
+                "robot": robot.name,
+                "server.token": TOKEN,
+                "control.rate_hz": pipeline.RATE_HZ,
+                "teleop.mode_left": "handle",
+                "teleop.mode_right": "handle",
+                "record.camera_rate_hz": 0.0,
+            },
+        )
     )
     d = Daemon(cfg, robot=robot, out=io.StringIO())
     probe = pipeline.Probe(d)

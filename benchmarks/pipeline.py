@@ -524,21 +524,19 @@ async def run_phase(
     from mirrorlimb.daemon import Daemon
 
     cfg = config.load(
-        overrides={
-            "robot": robot.name,
-            "server.host": "127.0.0.1",
-            "server.port": 0,
-            "udp.host": "127.0.0.1",
-            "udp.port": 0,
-            "server.token": TOKEN,
-            "record.dir": str(rec_dir / mode),
-            "control.rate_hz": RATE_HZ,
-            "teleop.mode_left": mode,
-            "teleop.mode_right": mode,
-            # cameras render on a CPU-only machine's cores: measured apart (benchmarks/cameras.py)
-            "record.camera_rate_hz": 0.0,
-            "control.on_input": ON_INPUT,
-        }
+        overrides=config.loopback_overrides(
+            str(rec_dir / mode),
+            **{
+                "robot": robot.name,
+                "server.token": TOKEN,
+                "control.rate_hz": RATE_HZ,
+                "teleop.mode_left": mode,
+                "teleop.mode_right": mode,
+                # cameras render on a CPU-only machine's cores: benchmarks/cameras.py
+                "record.camera_rate_hz": 0.0,
+                "control.on_input": ON_INPUT,
+            },
+        )
     )
     d = Daemon(cfg, robot=robot, out=io.StringIO())
     probe = Probe(d)

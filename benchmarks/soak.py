@@ -530,21 +530,19 @@ async def _soak(
 
     robot = load_robot(robot_name)
     cfg = config.load(
-        overrides={
-            "robot": robot.name,
-            "server.host": "127.0.0.1",
-            "server.port": 0,
-            "udp.host": "127.0.0.1",
-            "udp.port": 0,
-            "server.token": TOKEN,
-            "server.latest_dir": str(root / "latest"),
-            "record.dir": str(disk.dir),
-            "control.rate_hz": RATE_HZ,
-            "teleop.mode_left": "handle",
-            "teleop.mode_right": "hand",
-            # cameras render on a CPU-only machine's cores: measured apart (benchmarks/cameras.py)
-            "record.camera_rate_hz": 0.0,
-        }
+        overrides=config.loopback_overrides(
+            str(disk.dir),
+            **{
+                "robot": robot.name,
+                "server.token": TOKEN,
+                "server.latest_dir": str(root / "latest"),
+                "control.rate_hz": RATE_HZ,
+                "teleop.mode_left": "handle",
+                "teleop.mode_right": "hand",
+                # cameras render on a CPU-only machine's cores: benchmarks/cameras.py
+                "record.camera_rate_hz": 0.0,
+            },
+        )
     )
     d = Daemon(cfg, robot=robot, out=io.StringIO())
     samples: list[tuple[float, int]] = []

@@ -148,24 +148,12 @@ def _ms(values: list[int]) -> dict[str, float]:
 
 
 async def _loop_lag(lag_ns: list[int], rq_ns: list[int], stop: asyncio.Event) -> None:
-    """Sleep LAG_PERIOD_S in a loop; ``lag_ns``: how late each wake-up was; ``rq_ns``: how much
-    of that the thread spent on the OS run queue (``/proc/.../schedstat``: others' load)."""
-    path = f"/proc/self/task/{threading.get_native_id()}/schedstat"
-    fd = os.open(path, os.O_RDONLY) if os.path.exists(path) else -1
+    """pipeline.py's probe: sleep LAG_PERIOD_S in a loop; how late each wake-up was, and how
+    much of that the thread spent on the OS run queue (others' load)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import pipeline
 
-    def rq() -> int:
-        return int(os.pread(fd, 96, 0).split()[1]) if fd >= 0 else 0
-
-    period_ns = int(LAG_PERIOD_S * 1e9)
-    try:
-        while not stop.is_set():
-            t0, q0 = time.perf_counter_ns(), rq()
-            await asyncio.sleep(LAG_PERIOD_S)
-            lag_ns.append(time.perf_counter_ns() - t0 - period_ns)
-            rq_ns.append(rq() - q0)
-    finally:
-        if fd >= 0:
-            os.close(fd)
+    await pipeline._loop_lag(lag_ns, rq_ns, stop, LAG_PERIOD_S)
 
 
 def _category(filename: str, name: str) -> str | None:

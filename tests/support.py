@@ -16,6 +16,8 @@ from typing import IO, Any
 
 import pytest
 
+from mirrorlimb.config import loopback_overrides as loopback_overrides  # one definition
+
 REQUIRE_ALL = os.environ.get("MIRRORLIMB_REQUIRE_ALL") == "1"
 
 
@@ -34,19 +36,6 @@ def require_executable(name: str) -> str:
     require(path is not None, f"{name} not found on PATH")
     assert path is not None
     return path
-
-
-def loopback_overrides(record_dir: str | os.PathLike[str], **extra: Any) -> dict[str, Any]:
-    """Config overrides for a daemon on 127.0.0.1 with OS-chosen ports (tests never bind
-    other addresses), recording into ``record_dir``; ``extra`` adds dotted overrides."""
-    return {
-        "server.host": "127.0.0.1",
-        "server.port": 0,
-        "udp.host": "127.0.0.1",
-        "udp.port": 0,
-        "record.dir": str(record_dir),
-        **extra,
-    }
 
 
 class FakeFullDisk:

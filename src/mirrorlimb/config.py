@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import os
 import tomllib
 import typing
 from collections.abc import Mapping
@@ -610,3 +611,16 @@ def to_toml(cfg: Config) -> str:
                 comment += f" [{' | '.join(map(str, f.metadata['choices']))}]"
             lines.append(f"{f.name} = {_toml_value(value)}  # {comment}")
     return "\n".join(lines) + "\n"
+
+
+def loopback_overrides(record_dir: str | os.PathLike[str], **extra: Any) -> dict[str, Any]:
+    """Overrides for a daemon on 127.0.0.1 with OS-chosen ports (tests and benchmarks never
+    bind other addresses), recording into ``record_dir``; ``extra`` adds dotted overrides."""
+    return {
+        "server.host": "127.0.0.1",
+        "server.port": 0,
+        "udp.host": "127.0.0.1",
+        "udp.port": 0,
+        "record.dir": str(record_dir),
+        **extra,
+    }

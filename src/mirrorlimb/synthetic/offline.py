@@ -98,6 +98,7 @@ def run_task(
     )
     scale = p.motion_scale
     events: list[tuple[float, str]] = []
+    on_input = cfg.control.on_input  # commands on input arrival, as the live daemon does
     t0 = t_ns
     carried: list[F64] = []
     t_seen = plan.time_of("lift") if place else None  # when the operator looks at the grasp
@@ -112,6 +113,8 @@ def run_task(
                 frame = json.dumps(controller_frame(seq, script((next_frame_ns - t0) / NS)))
                 hub.raw(SOURCE_HANDLE, next_frame_ns, frame)  # as the web transport does
                 ingest_payload(hub, SOURCE_HANDLE, frame, next_frame_ns)
+                if on_input:  # as the daemon's control loop: a step on its arrival
+                    p.react(next_frame_ns)
                 seq += 1
                 next_frame_ns += int(NS / _CONTROLLER_HZ)
             info = p.tick(t_ns)
@@ -137,6 +140,8 @@ def run_task(
                 t_plan = max(0.0, (next_pkt_ns - engage_at) / NS)
                 for data in sender.packets(t_plan, next_pkt_ns):
                     stream.handle_datagram(data, ("127.0.0.1", 40000), next_pkt_ns)
+                    if on_input:
+                        p.react(next_pkt_ns)
                 next_pkt_ns += NS // 60
             if not engaged and t_ns >= engage_at:
                 p.request_engage(side, True)
