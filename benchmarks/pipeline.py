@@ -84,6 +84,8 @@ from typing import Any
 
 import numpy as np
 
+#: the operator process reads its channel (--channel) from here
+CHANNEL_ENV = "MIRRORLIMB_BENCH_CHANNEL"
 TOKEN = "bench-pipeline-token-0123"
 RATE_HZ = 100.0
 ON_INPUT = True  # control.on_input (--no-on-input: commands on the tick grid only)
@@ -147,7 +149,10 @@ async def _client(mode: str, port: int, udp_port: int, cafile: str, duration_s: 
     if mode == "handle":
         from mirrorlimb.synthetic.operator import ControllerOperator
 
-        op = ControllerOperator(f"https://127.0.0.1:{port}", TOKEN, cafile=cafile, rate_hz=90.0)
+        channel = os.environ.get(CHANNEL_ENV, "websocket")
+        op = ControllerOperator(
+            f"https://127.0.0.1:{port}", TOKEN, cafile=cafile, rate_hz=90.0, channel=channel
+        )
         await op.connect()
         try:
             await op.run(_controller_script, duration_s)
@@ -760,9 +765,15 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="control.on_input = false: commands on the tick grid only (the before figure)",
     )
+    ap.add_argument(
+        "--channel", choices=("websocket", "socketio"), default="websocket",
+        help="how the controller operator sends: the input socket (the page's way) or "
+        "Socket.IO events",
+    )  # fmt: skip
     ap.add_argument("--client", nargs=5, metavar=("MODE", "PORT", "UDP", "CA", "SECONDS"),
                     help=argparse.SUPPRESS)  # fmt: skip
     args = ap.parse_args(argv)
+    os.environ[CHANNEL_ENV] = args.channel  # (read by the operator process)
     if args.client:
         mode, port, udp_port, cafile, secs = args.client
         asyncio.run(_client(mode, int(port), int(udp_port), cafile, float(secs)))
@@ -776,6 +787,7 @@ def main(argv: list[str] | None = None) -> int:
     cfg = config.load(overrides={"server.event_loop": args.loop})
     result = run_loop(cfg, main_async(args.quick, args.robot, args.profile))
     result["event_loop"] = args.loop
+    result["channel"] = args.channel
     print(json.dumps(result, indent=1))
     return 0
 

@@ -1,38 +1,40 @@
 """The web path's own CPU cost per controller frame, event-loop lag, and where the time goes.
 
-    python benchmarks/web_cost.py [--quick] [--mode handler|floor|both] [--runs N] [--no-profile]
-                                  [--no-compress]
+    python benchmarks/web_cost.py [--quick] [--channel websocket|socketio|both]
+                                  [--mode handler|floor|both] [--runs N] [--no-profile]
+                                  [--no-compress] [--loop asyncio|uvloop]
     (prints one JSON object; full: 15 s windows, quick: 5 s)
 
 The daemon's web server (:class:`mirrorlimb.transport.web.WebServer`, configured from the
-daemon's defaults, TLS, python-socketio over aiohttp) and its :class:`InputHub` run in this
-process, on this process's main thread's event loop, with a raw sink attached (what the
-recorder sees; here it only counts). There is no control thread: every CPU second this process
-spends is the web path's (Socket.IO, Engine.IO, the websocket, TLS, decode, the hub, pings,
-the latest-frame file writer). The operator runs in a *separate process* (this script started
-with ``--client``): a python-socketio client over TLS sending ``controller-data`` with both
-controllers at 90 Hz, as the page does (the wrists on a small loop, the trigger sweeping), as
-the page's JSON text, offering permessage-deflate as browsers do (``--no-compress``: not).
+daemon's defaults, TLS over aiohttp) and its :class:`InputHub` run in this process, on this
+process's main thread's event loop, with a raw sink attached (what the recorder sees; here it
+only counts). There is no control thread: every CPU second this process spends is the web
+path's (the websocket, TLS, Socket.IO / Engine.IO, decode, the hub, pings, the latest-frame
+file writer). The operator runs in a *separate process* (this script started with
+``--client``): a python-socketio client over TLS sending both controllers at 90 Hz, as the page
+does (the wrists on a small loop, the trigger sweeping), as the page's JSON text, offering
+permessage-deflate as browsers do (``--no-compress``: not). ``--channel``: it sends them on the
+input socket (``websocket``: ``/ws/input``, ``controller-data\n<payload>`` messages, the page's
+way) or as Socket.IO ``controller-data`` events (``socketio``), or both in turn.
 
-Two modes (``--mode``, alternating run by run): ``handler``, the daemon's own
-``controller-data`` handler (checks, raw sink, decode, hub); ``floor``, the same server with
-that handler replaced by one that only counts the frame: what the Socket.IO / Engine.IO /
-websocket / TLS / asyncio stack costs by itself, which no change to our handler can remove.
+Per channel two modes (``--mode``, alternating run by run): ``<channel>``, the daemon's own
+handler (checks, raw sink, decode, hub); ``<channel>_floor``, the same server with that handler
+replaced by one that only counts the frame: what the websocket / TLS / asyncio stack (and for
+Socket.IO, its layers) costs by itself, which no change to our handler can remove.
 
-Per mode and run, one measurement window (after a warm-up second):
+Per mode and run, two measurement windows (after a warm-up second):
 
-- ``cpu_ms_per_frame``: CPU time (user + system) / controller frames accepted by the hub, for
-  the whole process (``time.process_time``), the event-loop thread (``time.thread_time``) and
-  the rest (``other``: the default executor writing the latest-frame files, and any thread a
-  library starts);
-- ``loop_lag_ms``: a probe task sleeps 5 ms in a loop; lag = actual sleep - 5 ms (p50/p99/max);
-  ``loop_lag_run_queue_ms``: the event-loop thread's wait on the OS run queue during each of
-  those sleeps (the part of the lag others' load caused), ``loop_lag_excl_run_queue_ms``: the
-  lag without it (what this process's own work caused);
+- a CPU window, nothing else in the loop: ``cpu_ms_per_frame``, CPU time (user + system) /
+  controller frames accepted by the hub, for the whole process (``time.process_time``), the
+  event-loop thread (``time.thread_time``) and the rest (``other``: the default executor
+  writing the latest-frame files, and any thread a library starts);
+- a lag window: ``loop_lag_ms``, a probe task sleeps 5 ms in a loop; lag = actual sleep - 5 ms
+  (p50/p99/max); ``loop_lag_run_queue_ms``: the event-loop thread's wait on the OS run queue
+  during each of those sleeps (the part of the lag others' load caused),
+  ``loop_lag_excl_run_queue_ms``: the lag without it (what this process's own work caused).
+  (The probe wakes 200 times a second, which costs CPU of its own: hence its own window.)
 - ``frames``, ``rate_hz``, ``dropped`` (by reason) and ``payload_bytes`` (mean wire payload);
-- ``idle_cpu_percent``: the process's CPU before the client connects, the lag probe running
-  (the probe wakes 200 times a second and costs CPU of its own, counted in the figures above);
-  ``cpu_ms_per_frame_excl_idle``: ``process`` less that idle share.
+  ``idle_cpu_percent``: the process's CPU before the client connects.
 
 ``profile`` (unless ``--no-profile``): one more window with cProfile (timing the thread's CPU
 time, so idle waits and preemption do not count) on the event-loop thread; the functions' own
@@ -97,10 +99,12 @@ def _script(t_s: float) -> dict[str, Any]:
     return out
 
 
-async def _client(port: int, cafile: str, seconds: float, compress: bool) -> None:
+async def _client(port: int, cafile: str, seconds: float, compress: bool, channel: str) -> None:
     """Send both controllers at RATE_HZ for ``seconds``, as the page does (``volatile`` only
     changes what happens while disconnected). ``compress``: offer permessage-deflate, as
-    browsers do (python-socketio's client does not by default)."""
+    browsers do (python-socketio's client does not by default). ``channel``: ``socketio``
+    (``controller-data`` events) or ``websocket`` (the input socket, ``/ws/input``, for this
+    Socket.IO session: ``controller-data\n<payload>`` text messages)."""
     import aiohttp
     import socketio
 
@@ -117,6 +121,12 @@ async def _client(port: int, cafile: str, seconds: float, compress: bool) -> Non
         f"https://127.0.0.1:{port}", auth={"token": TOKEN}, transports=["websocket"],
         wait_timeout=10,
     )  # fmt: skip
+    ws = None
+    if channel == "websocket":
+        ws = await session.ws_connect(
+            f"https://127.0.0.1:{port}/ws/input?token={TOKEN}&sid={sio.get_sid()}",
+            compress=15 if compress else 0,
+        )
     try:
         period = 1.0 / RATE_HZ
         t0 = time.monotonic()
@@ -124,10 +134,15 @@ async def _client(port: int, cafile: str, seconds: float, compress: bool) -> Non
         while (t := time.monotonic() - t0) <= seconds:
             states = _script(t)
             payload = json.dumps(operator.controller_frame(k, states), separators=(",", ":"))
-            await sio.emit("controller-data", payload)
+            if ws is not None:
+                await ws.send_str("controller-data\n" + payload)
+            else:
+                await sio.emit("controller-data", payload)
             k += 1
             await asyncio.sleep(max(0.0, t0 + k * period - time.monotonic()))
     finally:
+        if ws is not None:
+            await ws.close()
         await sio.disconnect()
         await session.close()
 
@@ -278,11 +293,15 @@ class Server:
         return dict(snap["drops"])
 
 
-async def _window(srv: Server, seconds: float, profile: bool) -> dict[str, Any]:
+async def _window(
+    srv: Server, seconds: float, profile: bool, probe: bool = False
+) -> dict[str, Any]:
+    """CPU per frame (``probe`` False: nothing else runs in the loop) or loop lag (``probe``:
+    the 5 ms sleep probe, whose own wake-ups cost CPU; the window's CPU is then not reported)."""
     lag_ns: list[int] = []
     rq_ns: list[int] = []
     stop = asyncio.Event()
-    lag_task = asyncio.create_task(_loop_lag(lag_ns, rq_ns, stop))
+    lag_task = asyncio.create_task(_loop_lag(lag_ns, rq_ns, stop)) if probe else None
     # CPU time, not wall time: the loop's idle wait in epoll and preemption are not its cost
     prof = cProfile.Profile(time.thread_time) if profile else None
     threads0 = _thread_cpu_s()
@@ -297,10 +316,17 @@ async def _window(srv: Server, seconds: float, profile: bool) -> dict[str, Any]:
     f1, r1, b1 = srv.frames(), srv.raw_count, srv.raw_bytes
     threads1 = _thread_cpu_s()
     stop.set()
-    await lag_task
+    if lag_task is not None:
+        await lag_task
     frames = f1 - f0
     if prof is not None:
         return _profile_summary(prof, frames)
+    if probe:
+        return {
+            "loop_lag_ms": _ms(lag_ns),
+            "loop_lag_run_queue_ms": _ms(rq_ns),
+            "loop_lag_excl_run_queue_ms": _ms([a - b for a, b in zip(lag_ns, rq_ns, strict=True)]),
+        }
     per = 1e3 / max(frames, 1)
     return {
         "frames": frames,
@@ -317,33 +343,28 @@ async def _window(srv: Server, seconds: float, profile: bool) -> dict[str, Any]:
             for k, v in sorted(threads1.items())
             if v - threads0.get(k, 0.0) > 0
         },
-        "loop_lag_ms": _ms(lag_ns),
-        "loop_lag_run_queue_ms": _ms(rq_ns),
-        "loop_lag_excl_run_queue_ms": _ms([a - b for a, b in zip(lag_ns, rq_ns, strict=True)]),
     }
 
 
 async def _idle_cpu_percent(seconds: float = 2.0) -> float:
-    """Process CPU (% of a core) with no client, the lag probe running: its own cost."""
-    stop = asyncio.Event()
-    task = asyncio.create_task(_loop_lag([], [], stop))
+    """Process CPU (% of a core) with no client: the server's own background work."""
     w0, p0 = time.perf_counter(), time.process_time()
     await asyncio.sleep(seconds)
     w1, p1 = time.perf_counter(), time.process_time()
-    stop.set()
-    await task
     return round(100.0 * (p1 - p0) / (w1 - w0), 2)
 
 
 async def run_mode(
     mode: str, data_dir: Path, seconds: float, profile: bool, compress: bool, warmup_s: float = 1.0
 ) -> dict[str, Any]:
-    """One server (``mode`` ``floor``: with a counting-only frame handler) and one operator
-    process: a window (and a profiled one)."""
+    """One server and one operator process: a CPU window, a loop-lag window (and a profiled
+    one). ``mode``: ``<channel>`` (the daemon's handler) or ``<channel>_floor`` (a handler that
+    only counts the frame), channel ``socketio`` or ``websocket``."""
+    channel, _, floor = mode.partition("_")
     srv = Server(data_dir)
     await srv.web.start()
     idle = await _idle_cpu_percent()
-    if mode == "floor":
+    if floor:
         from mirrorlimb.wire.webxr import EVENT_HANDLE, STREAM_HANDLE
 
         stats = srv.hub.stats[STREAM_HANDLE]
@@ -351,11 +372,16 @@ async def run_mode(
         async def count_only(sid: str, data: Any = None) -> None:
             stats.accepted(0)
 
+        def count_only_payload(sid: str, event: str, data: Any, now_ns: int) -> bool:
+            stats.accepted(0)
+            return True
+
         srv.web.sio.on(EVENT_HANDLE, count_only)
-    client_s = seconds * (2 if profile else 1) + warmup_s + 10.0
+        srv.web.handle_payload = count_only_payload  # type: ignore[method-assign]
+    client_s = seconds * (3 if profile else 2) + warmup_s + 10.0
     client = subprocess.Popen(
         [sys.executable, __file__, "--client", str(srv.web.port), str(srv.cert.path),
-         str(client_s), "1" if compress else "0"],
+         str(client_s), "1" if compress else "0", channel],
     )  # fmt: skip
     try:
         deadline = time.monotonic() + 30.0
@@ -365,12 +391,11 @@ async def run_mode(
             await asyncio.sleep(0.02)
         await asyncio.sleep(warmup_s)
         out = await _window(srv, seconds, profile=False)
+        out.update(await _window(srv, seconds, profile=False, probe=True))
         if profile:
             out["profile"] = await _window(srv, seconds, profile=True)
         out["dropped"] = srv.dropped()
         out["idle_cpu_percent"] = idle
-        busy_ms = out["cpu_ms_per_frame"]["process"]
-        out["cpu_ms_per_frame_excl_idle"] = round(busy_ms - 10.0 * idle / RATE_HZ, 4)
     finally:
         client.terminate()
         client.wait(10)
@@ -444,6 +469,10 @@ async def main_async(
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="5 s windows instead of 15 s")
+    ap.add_argument(
+        "--channel", choices=("socketio", "websocket", "both"), default="both",
+        help="how the operator sends: Socket.IO events or the input socket (/ws/input)",
+    )  # fmt: skip
     ap.add_argument("--mode", choices=("handler", "floor", "both"), default="both")
     ap.add_argument("--runs", type=int, default=1, help="windows per mode (alternating)")
     ap.add_argument("--no-profile", action="store_true", help="skip the profiled window")
@@ -455,14 +484,16 @@ def main(argv: list[str] | None = None) -> int:
         "--loop", choices=("asyncio", "uvloop"), default="asyncio",
         help="the server's event loop",
     )  # fmt: skip
-    ap.add_argument("--client", nargs=4, metavar=("PORT", "CA", "SECONDS", "COMPRESS"),
+    ap.add_argument("--client", nargs=5, metavar=("PORT", "CA", "SECONDS", "COMPRESS", "CHANNEL"),
                     help=argparse.SUPPRESS)  # fmt: skip
     args = ap.parse_args(argv)
     if args.client:
-        port, cafile, secs, compress = args.client
-        asyncio.run(_client(int(port), cafile, float(secs), compress == "1"))
+        port, cafile, secs, compress, channel = args.client
+        asyncio.run(_client(int(port), cafile, float(secs), compress == "1", channel))
         return 0
-    modes = ["handler", "floor"] if args.mode == "both" else [args.mode]
+    channels = ["websocket", "socketio"] if args.channel == "both" else [args.channel]
+    kinds = ["", "_floor"] if args.mode == "both" else ["" if args.mode == "handler" else "_floor"]
+    modes = [c + k for c in channels for k in kinds]
     seconds = 5.0 if args.quick else 15.0
     loop_factory = None
     if args.loop == "uvloop":

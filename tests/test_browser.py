@@ -24,6 +24,7 @@ from mirrorlimb.config import ServerConfig
 from mirrorlimb.inputs.hub import InputHub
 from mirrorlimb.transport import tls
 from mirrorlimb.transport.web import CLIENT_DIR, HEADLESS_CHROMIUM_ARGS, WebServer
+from mirrorlimb.wire import typed
 from support import require, require_executable
 
 pytestmark = pytest.mark.browser
@@ -132,6 +133,8 @@ def test_controller_motion_and_trigger_arrive_in_the_robot_frame(
 ) -> None:
     set_mode(page, "controllers")
     page.evaluate("window.__xrDevice.controllers.right.position.set(0.2, 1.3, -0.4)")
+    raw: list[tuple[str, str | bytes]] = []
+    server.hub.raw_sink = lambda source, t, payload: raw.append((source, payload))
     before = fresh_sample(server, "handle", "right")
     # 10 cm along WebXR -Z (forward) is 10 cm along robot +X.
     page.evaluate("window.__xrDevice.controllers.right.position.set(0.2, 1.3, -0.5)")
@@ -143,12 +146,52 @@ def test_controller_motion_and_trigger_arrive_in_the_robot_frame(
     )
     assert after.frame.handedness == "right"
     assert after.frame.buttons[0].value == 0.0
+    # the page's frames take the compiled decoder (nothing in them it leaves to the reference)
+    server.hub.raw_sink = None
+    assert raw and all(typed.handle_frame(p) is not None for s, p in raw if "controller" in s)
 
     page.evaluate("window.__xrDevice.controllers.right.updateButtonValue('trigger', 1)")
     pressed = fresh_sample(server, "handle", "right")
     assert pressed.frame.buttons[0].value == 1.0 and pressed.frame.buttons[0].pressed
     page.evaluate("window.__xrDevice.controllers.right.updateButtonValue('trigger', 0)")
     assert server.hub.handle["left"].get() is not None
+    assert server.hub.stats["webxr_handle"].drops == {}
+    # ... and they came over the input socket, not Socket.IO events
+    assert page.get_attribute("body", "data-input-channel") == "websocket"
+    before_msgs = input_sockets(server)["messages"]
+    fresh_sample(server, "handle", "right")
+    assert input_sockets(server)["messages"] >= before_msgs + 10
+    assert input_sockets(server)["open"] == 1
+
+
+def input_sockets(server: ServerThread) -> dict[str, Any]:
+    snap: dict[str, Any] = server.server.web_snapshot(time.monotonic_ns())["input_sockets"]
+    return snap
+
+
+def test_frames_go_over_socketio_while_the_input_socket_is_down(
+    page: Any, server: ServerThread
+) -> None:
+    """The daemon drops the input socket: the page sends over Socket.IO at once (no gap in
+    the stream) and opens a new input socket a little later."""
+    set_mode(page, "controllers")
+    fresh_sample(server, "handle", "right")
+    page.wait_for_selector("body[data-input-channel='websocket']")
+    sid = server.server.controller_sid
+    opened = input_sockets(server)["opened"]
+    ws = server.server._input_sockets[sid]
+    server.call(ws.close(code=1011, message=b"test: dropped by the server"))
+    page.wait_for_selector("body[data-input-channel='socketio']", timeout=5000)
+    msgs = input_sockets(server)["messages"]
+    # (the page waits 2 s before it tries again: 5 frames take ~0.1 s)
+    during = fresh_sample(server, "handle", "right", after_frames=5)
+    assert page.get_attribute("body", "data-input-channel") == "socketio"
+    assert input_sockets(server)["messages"] == msgs  # they were Socket.IO events
+    assert during.frame.handedness == "right"
+    page.wait_for_selector("body[data-input-channel='websocket']", timeout=10000)
+    assert input_sockets(server)["opened"] == opened + 1
+    fresh_sample(server, "handle", "right")
+    assert input_sockets(server)["messages"] > msgs
     assert server.hub.stats["webxr_handle"].drops == {}
 
 
@@ -161,10 +204,16 @@ def test_page_reconnects_after_the_server_drops_it(page: Any, server: ServerThre
     resumed = fresh_sample(server, "handle", "right")
     assert resumed.frame.handedness == "right"
     page.wait_for_selector("body[data-connected='true'][data-role='controller']")
+    # the old session's input socket was closed with it; the new session has its own
+    page.wait_for_selector("body[data-input-channel='websocket']", timeout=10000)
+    new_sid = server.server.controller_sid
+    assert list(server.server._input_sockets) == [new_sid]
 
 
 def test_hand_tracking_arrives_as_26_joint_hands(page: Any, server: ServerThread) -> None:
     set_mode(page, "hands")
+    raw: list[tuple[str, str | bytes]] = []
+    server.hub.raw_sink = lambda source, t, payload: raw.append((source, payload))
     for side in ("left", "right"):
         sample = fresh_sample(server, "hand", side)
         assert sample.frame.handedness == side
@@ -172,6 +221,9 @@ def test_hand_tracking_arrives_as_26_joint_hands(page: Any, server: ServerThread
         assert np.all(np.isfinite(sample.frame.joint_positions))
         # The wrist (OpenXR index 1) is the hand's pose.
         np.testing.assert_allclose(sample.frame.joint_positions[1], sample.frame.pose.position)
+    server.hub.raw_sink = None
+    hands = [p for s, p in raw if s.endswith("hand-data")]
+    assert hands and all(typed.hand_frame(p) is not None for p in hands)
     assert server.hub.stats["webxr_hand"].drops == {}
     text = page.inner_text("body")
     assert "webxr_hand" in text and "browser-test" in text

@@ -515,6 +515,56 @@ def test_valid_webxr_frames_are_accepted(source: str, seed: int, as_bytes: bool)
         assert ingest_payload(InputHub(), source, payload, recv_ns=0)
 
 
+def _frame_bits(frame: schema.HandleFrame | schema.HandFrame) -> list[Any]:
+    """Everything in a decoded frame, numbers as their bytes (so -0.0 differs from 0.0)."""
+    out: list[Any] = [type(frame).__name__, frame.timestamp, frame.seq]
+
+    def bits(v: Any) -> Any:
+        if isinstance(v, np.ndarray):
+            return (v.shape, v.dtype.str, v.tobytes())
+        if isinstance(v, float):
+            return struct.pack("<d", v)
+        if isinstance(v, schema.Pose):
+            return (bits(v.position), bits(v.orientation_xyzw))
+        if isinstance(v, tuple):
+            return tuple(bits(x) for x in v)
+        if dataclasses.is_dataclass(v):
+            return (type(v).__name__, *(bits(getattr(v, f.name)) for f in dataclasses.fields(v)))
+        return (type(v).__name__, v)
+
+    out.extend(bits(h) for h in frame.data)
+    return out
+
+
+@settings(FUZZ, max_examples=800)
+@given(st.data())
+def test_the_compiled_decoder_agrees_with_the_reference_bit_for_bit(data: st.DataObject) -> None:
+    """wire.typed (the common case, compiled) accepts only what the reference decoders accept,
+    with the same numbers to the bit; valid frames take it (it is the fast path)."""
+    from mirrorlimb.wire import typed
+    from mirrorlimb.wire.webxr import decode_payload_reference
+
+    source = data.draw(sources)
+    valid = data.draw(st.booleans())
+    if valid:
+        text = json.dumps(valid_payload(source, data.draw(seeds)))
+        payload: str | bytes = text.encode() if data.draw(st.booleans()) else text
+    else:
+        payload = data.draw(wire_payloads(source))
+    fast_decode = typed.handle_frame if source == SOURCE_HANDLE else typed.hand_frame
+    with strict_warnings():
+        fast = fast_decode(payload)
+        try:
+            ref: Any = decode_payload_reference(source, payload)
+        except ProtocolError as exc:
+            ref = exc
+    if valid:
+        assert fast is not None
+    if fast is not None:
+        assert not isinstance(ref, ProtocolError), (ref, payload)
+        assert _frame_bits(fast) == _frame_bits(ref)
+
+
 # The inputs the fuzz found, as regular cases (each raised or got through before its fix).
 def _handle_with(path: tuple[Any, ...], value: Any) -> dict[str, Any]:
     p = valid_handle_payload(1)

@@ -68,6 +68,11 @@ class ServerConfig:
     max_clients: int = _f(
         64, lo=1, hi=4096, doc="Socket.IO connections at once; more are refused (too_many_clients)"
     )
+    input_socket: bool = _f(
+        True,
+        doc="also take the page's input frames over a plain WebSocket (/ws/input: a third "
+        "of Socket.IO's CPU per frame); false: Socket.IO only (the page falls back by itself)",
+    )
     latest_dir: str = _f("", doc="where latest-frame JSON files go; empty = user data dir")
     latest_file_hz: float = _f(
         10.0, lo=0.0, hi=200.0, doc="latest-frame files are rewritten at most this often; 0 = off"

@@ -35,3 +35,23 @@ def write_bytes_atomic(path: str | Path, data: bytes, mode: int | None = None) -
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+def rewrite_bytes_atomic(path: Path, data: bytes) -> None:
+    """:func:`write_bytes_atomic` for a file one writer rewrites many times a second (the
+    latest-frame files): the temp file's name is fixed per process (``.<name>.<pid>.tmp``),
+    so there is no random name to make and no directory to check; four system calls."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    except FileNotFoundError:  # the first write, or the directory was removed
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    try:
+        with os.fdopen(fd, "wb", buffering=0) as fh:
+            fh.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise

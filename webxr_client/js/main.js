@@ -6,12 +6,13 @@ import { XrStreamer } from './xr.js';
 import { SceneView } from './scene.js';
 import { CameraPanel, Hud } from './hud.js';
 import { forgetToken, obtainToken } from './pairing.js';
+import { InputSocket } from './input_socket.js';
 
 const params = new URLSearchParams(location.search);
 const { token, source: tokenSource } = await obtainToken(params);
 const $ = (id) => document.getElementById(id);
 
-const state = { connected: false, role: null, error: null, xr: null, engaged: { left: false, right: false } };
+const state = { connected: false, role: null, error: null, xr: null, input: null, engaged: { left: false, right: false } };
 
 async function installEmulator() {
   const iwer = await import('/vendor/iwer/iwer.module.js');
@@ -26,6 +27,9 @@ function render() {
   $('conn-state').textContent = conn;
   $('conn-state').className = state.connected ? 'ok' : 'bad';
   $('role').textContent = state.role || '-';
+  const inp = state.input;
+  $('input-channel').textContent = inp && inp.open ? 'websocket' : 'socket.io';
+  document.body.dataset.inputChannel = inp && inp.open ? 'websocket' : 'socketio';
   const xr = state.xr;
   $('xr-state').textContent = xr && xr.inSession
     ? `${xr.sessionType}, space ${xr.refSpace}${xr.visible ? '' : ', hidden (not sending)'}`
@@ -58,8 +62,16 @@ const socket = io({
   reconnectionDelay: 500,
   reconnectionDelayMax: 3000,
 });
-socket.on('connect', () => { state.connected = true; state.error = null; render(); });
+// input frames over the input socket when it is open (?input=socketio: Socket.IO only)
+const inputSocket = new InputSocket({
+  token,
+  enabled: params.get('input') !== 'socketio',
+  onState: (s) => { state.input = s; render(); },
+});
+window.__inputSocket = inputSocket;
+socket.on('connect', () => { state.connected = true; state.error = null; inputSocket.start(socket.id); render(); });
 socket.on('disconnect', (reason) => {
+  inputSocket.stop();
   state.connected = false;
   state.role = null;
   state.error = reason;
@@ -115,7 +127,8 @@ socket.on('haptic', (msg) => hud.onHaptic(msg));
 function send(event, frame) {
   // Only fresh frames: nothing is queued while disconnected (volatile, and checked here).
   if (!socket.connected || state.role !== 'controller') return false;
-  socket.volatile.emit(event, JSON.stringify(frame));
+  const text = JSON.stringify(frame);
+  if (!inputSocket.send(event, text)) socket.volatile.emit(event, text);
   return true;
 }
 

@@ -2,7 +2,9 @@
 
 - :class:`ControllerOperator`: a python-socketio client over TLS (trusting the daemon's
   certificate) that sends ``controller-data`` frames (paper Table 2, WebXR ``local-floor``
-  coordinates, quantised like the page) at a fixed rate from a :data:`ControllerScript`.
+  coordinates, quantised like the page) at a fixed rate from a :data:`ControllerScript`; like
+  the page, over the daemon's input socket (``/ws/input``) when it has one, else as Socket.IO
+  events.
 - hands: :class:`mirrorlimb.synthetic.hand.SyntheticHandSender` sends MirrorLimb UDP packets
   from a hand script.
 - :class:`DaemonApi`: the HTTP API (status, engage, reset, record) over HTTPS with the token.
@@ -23,6 +25,7 @@ import json
 import logging
 import ssl
 import time
+import urllib.parse
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -93,7 +96,9 @@ def webxr_delta(robot_delta_m: F64) -> F64:
 
 
 class ControllerOperator:
-    """Sends ``controller-data`` from a script at ``rate_hz`` over Socket.IO + TLS."""
+    """Sends ``controller-data`` from a script at ``rate_hz`` over TLS: on the input socket
+    (``channel="websocket"``, the page's way; Socket.IO events when the daemon has no input
+    socket) or as Socket.IO events (``channel="socketio"``)."""
 
     def __init__(
         self,
@@ -102,15 +107,21 @@ class ControllerOperator:
         *,
         cafile: str | Path | None = None,
         rate_hz: float = 90.0,
+        channel: str = "websocket",
     ) -> None:
+        if channel not in ("websocket", "socketio"):
+            raise ValueError(f"channel {channel!r}: websocket or socketio")
         self.url = url
         self.token = token
         self.cafile = cafile
         self.rate_hz = rate_hz
+        self.channel = channel
         self.sent = 0
         self.role: str | None = None
         self._session: aiohttp.ClientSession | None = None
         self.sio: socketio.AsyncClient | None = None
+        #: the input socket, when open (None: frames go as Socket.IO events)
+        self.ws: aiohttp.ClientWebSocketResponse | None = None
 
     async def connect(self) -> None:
         ctx = _ssl_context(self.cafile)
@@ -120,6 +131,21 @@ class ControllerOperator:
         await self.sio.connect(
             self.url, auth={"token": self.token}, transports=["websocket"], wait_timeout=10
         )
+        if self.channel == "websocket":
+            q = urllib.parse.urlencode({"token": self.token, "sid": self.sio.get_sid()})
+            try:
+                self.ws = await self._session.ws_connect(f"{self.url}/ws/input?{q}")
+            except aiohttp.WSServerHandshakeError as exc:  # (server.input_socket = false)
+                log.warning("no input socket (%s): sending Socket.IO events", exc.status)
+
+    async def send(self, payload: str) -> None:
+        """One ``controller-data`` payload, on the input socket if open, else Socket.IO."""
+        ws = self.ws
+        if ws is not None and not ws.closed:
+            await ws.send_str("controller-data\n" + payload)
+        else:
+            assert self.sio is not None, "connect() first"
+            await self.sio.emit("controller-data", payload)
 
     async def _on_role(self, data: dict[str, str]) -> None:
         self.role = data.get("role")
@@ -135,12 +161,15 @@ class ControllerOperator:
             if t > duration_s:
                 break
             frame = controller_frame(self.sent, script(t))
-            await self.sio.emit("controller-data", json.dumps(frame, separators=(",", ":")))
+            await self.send(json.dumps(frame, separators=(",", ":")))
             self.sent += 1
             k += 1
             await asyncio.sleep(max(0.0, t0 + t_from + k * period - time.monotonic()))
 
     async def close(self) -> None:
+        if self.ws is not None:
+            await self.ws.close()
+            self.ws = None
         if self.sio is not None:
             await self.sio.disconnect()
             self.sio = None

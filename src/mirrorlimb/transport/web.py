@@ -12,6 +12,11 @@ One aiohttp application on one TLS port serves
   JSON object or a string holding one, in WebXR ``local-floor`` coordinates;
 - the HTTP API: ``GET /api/status``, ``POST /api/record/{start,stop,discard}``,
   ``POST /api/engage``, ``GET /api/latest/{handle,hand}``, ``POST /api/pair/new``;
+- the input socket (``GET /ws/input?token=T&sid=S``, unless ``input_socket`` is off): a plain
+  WebSocket over which the page with Socket.IO session ``S`` sends the same two events, one per
+  text message, ``<event>\n<payload>`` (``controller-data\n{...}``), at about a third of
+  Socket.IO's CPU per frame. It speaks for that Socket.IO client (its role, its rate buckets)
+  and is closed when that client leaves; nothing is sent back on it;
 - pairing: ``POST /api/pair {"code": "123456"}`` exchanges the current pairing code
   (:mod:`mirrorlimb.transport.pairing`) for the token.
 
@@ -20,15 +25,15 @@ Every Socket.IO connection and API call but ``POST /api/pair`` carries the daemo
 time. Browser origins other than the server's own
 (``https://<certificate name or address>:<port>``) are refused, and so is a connection beyond
 ``max_clients``. Each refusal is counted by reason (``web.rejected`` in ``/api/status``:
-``sio_no_token``, ``sio_bad_token``, ``sio_bad_origin``, ``sio_too_many_clients``, ``api_*``,
-``pair_*``) and logged at most once per 5 s per reason; accepted connections are counted in
-``web.connections``. Per-connection state lives in ``_clients`` only and leaves with the
+``sio_no_token``, ``sio_bad_token``, ``sio_bad_origin``, ``sio_too_many_clients``, ``ws_*``,
+``api_*``, ``pair_*``) and logged at most once per 5 s per reason; accepted connections are
+counted in ``web.connections``. Per-connection state lives in ``_clients`` only and leaves with the
 client (``disconnect_hooks`` let the scene and feedback channels drop theirs).
 
-Input path, per message: first the connection-level checks, ``not_controller`` (only one
-client controls at a time, the others observe) and ``rate_limited`` (per client and event, a
-token bucket at ``max_rate_hz``); a message passing them goes as received to
-:meth:`InputHub.raw` (the recorder: replay re-injects exactly these through
+Input path, per message (the same for both channels): first the connection-level checks,
+``not_controller`` (only one client controls at a time, the others observe) and
+``rate_limited`` (per client and event, a token bucket at ``max_rate_hz``); a message passing
+them goes as received to :meth:`InputHub.raw` (the recorder: replay re-injects exactly these through
 :func:`ingest_payload`, and decoding is deterministic, so it reproduces every accept and drop);
 then ``too_large`` (``max_message_bytes``) and the decoder's reasons
 (:mod:`mirrorlimb.wire.schema`).
@@ -58,11 +63,11 @@ from typing import Any, NoReturn
 
 import orjson
 import socketio
-from aiohttp import web
+from aiohttp import WSCloseCode, WSMsgType, web
 
 from mirrorlimb.config import ServerConfig
 from mirrorlimb.errors import MirrorlimbError, ProtocolError
-from mirrorlimb.files import write_bytes_atomic
+from mirrorlimb.files import rewrite_bytes_atomic
 from mirrorlimb.inputs.hub import NS_PER_S, SIDES, InputHub, LatestSlot, Sample
 from mirrorlimb.inputs.webxr import put_frame
 from mirrorlimb.logs import RateLimitedLog
@@ -110,6 +115,12 @@ RATE_BURST_S = 0.25
 PUBLIC_API_PATHS = frozenset({"/api/pair"})
 #: Engine.IO / Socket.IO packet framing around a payload (event name, brackets, prefixes).
 ENGINEIO_OVERHEAD_BYTES = 1024
+#: The input socket's route, and what separates a message's event name from its payload.
+INPUT_SOCKET_PATH = "/ws/input"
+INPUT_SOCKET_SEP = "\n"
+#: Input-socket close codes: the Socket.IO client it spoke for left / a newer one replaced it.
+WS_CLOSE_LEFT = 4000
+WS_CLOSE_REPLACED = 4001
 
 StatusFn = Callable[[], Mapping[str, Any]]
 RecordFn = Callable[[str], Mapping[str, Any] | Awaitable[Mapping[str, Any]]]
@@ -209,6 +220,14 @@ class WebServer:
             ("accepted", "observers", "closed", "handovers", "peak"), 0
         )
         self._closed_by: dict[str, int] = {}
+        #: the open input sockets, by the Socket.IO sid they speak for
+        self._input_sockets: dict[str, web.WebSocketResponse] = {}
+        #: input-socket counters: ``opened``, ``closed``, ``replaced``, ``messages`` and drops
+        #: that name no stream (``bad_event``, ``binary``, ``too_large_closed``)
+        self._input_counts = dict.fromkeys(
+            ("opened", "closed", "replaced", "messages", "bad_event", "binary", "too_large_closed"),
+            0,
+        )
         self._rlog = RateLimitedLog(log)
         self._runner: web.AppRunner | None = None
         self._latest_task: asyncio.Task[None] | None = None
@@ -217,6 +236,7 @@ class WebServer:
         #: called with a client's sid when it disconnects (e.g. transport.scene)
         self.disconnect_hooks: list[Callable[[str], None]] = []
         self._closed = False
+        self._background: set[asyncio.Future[Any]] = set()
         #: the pairing code (``serve`` prints one; ``POST /api/pair/new`` makes another)
         self.pairing = PairingCodes()
         # Last sender timestamp (Unix ms) per stream, for the latest-frame documents.
@@ -287,6 +307,9 @@ class WebServer:
                 await task
         runner, self._runner = self._runner, None
         if runner is not None:
+            for ws in list(self._input_sockets.values()):
+                with contextlib.suppress(Exception):
+                    await ws.close(code=WSCloseCode.GOING_AWAY, message=b"server closing")
             for sid in list(self._clients):
                 with contextlib.suppress(Exception):
                     await self.sio.disconnect(sid)
@@ -356,6 +379,8 @@ class WebServer:
         r.add_post("/api/reset", self._api_reset)
         r.add_get("/api/latest/handle", self._api_latest_handle)
         r.add_get("/api/latest/hand", self._api_latest_hand)
+        if self.cfg.input_socket:
+            r.add_get(INPUT_SOCKET_PATH, self._input_socket)
         self._add_pairing_routes()
         modules = self.client_dir / "js"
         if modules.is_dir():
@@ -388,6 +413,11 @@ class WebServer:
                 # Engine.IO sessions, Socket.IO-connected or not (a refused client's lasts
                 # until it closes it or misses a ping)
                 "engineio_sessions": len(self.sio.eio.sockets),
+            },
+            "input_sockets": {
+                "enabled": self.cfg.input_socket,
+                "open": len(self._input_sockets),
+                **self._input_counts,
             },
             "streams": {
                 name: self.hub.stats[name].snapshot(now_ns) for name in (STREAM_HANDLE, STREAM_HAND)
@@ -600,7 +630,7 @@ class WebServer:
                     doc = self.latest_handle_document()
                     if doc is not None:
                         data = orjson.dumps(doc)
-                        await asyncio.to_thread(write_bytes_atomic, handle_path, data)
+                        await asyncio.to_thread(rewrite_bytes_atomic, handle_path, data)
                 v = self._versions(self.hub.hand)
                 if v != seen_hand:
                     seen_hand = v
@@ -608,7 +638,7 @@ class WebServer:
                     doc = self.latest_hand_document()
                     if doc is not None:
                         data = orjson.dumps(doc)
-                        await asyncio.to_thread(write_bytes_atomic, hand_path, data)
+                        await asyncio.to_thread(rewrite_bytes_atomic, hand_path, data)
             except OSError as exc:
                 self._rlog.warning(
                     "latest_file", self._clock_ns(), "cannot write latest files: %s", exc
@@ -665,6 +695,7 @@ class WebServer:
             # python-socketio's reasons: a handful of fixed strings
             key = str(reason)[:40] if reason is not None else "unknown"
             self._closed_by[key] = self._closed_by.get(key, 0) + 1
+        self._close_input_socket(sid)
         for hook in self.disconnect_hooks:
             hook(sid)
         if self._controller == sid:
@@ -678,6 +709,108 @@ class WebServer:
                 self._connections["handovers"] += 1
                 with contextlib.suppress(Exception):
                     await self.sio.emit("role", {"role": "controller"}, to=nxt.sid)
+
+    # ------------------------------------------------------------------ the input socket
+
+    async def _input_socket(self, request: web.Request) -> web.StreamResponse:
+        """``GET /ws/input?token=T&sid=S``: the page's input frames over a plain WebSocket,
+        speaking for Socket.IO client ``S`` (see the module docstring)."""
+        origin = request.headers.get("Origin")
+        if origin is not None and origin not in self._origins:
+            return self._refuse_ws("ws_bad_origin", request, 403, "cross-origin connection refused")
+        token = request.query.get("token", "")
+        if not token:
+            return self._refuse_ws("ws_no_token", request, 401, "missing or wrong token")
+        if not self._token_ok(token):
+            return self._refuse_ws("ws_bad_token", request, 401, "missing or wrong token")
+        sid = request.query.get("sid", "")
+        if sid not in self._clients:
+            return self._refuse_ws(
+                "ws_unknown_sid", request, 409, "sid is not a connected Socket.IO client"
+            )
+        ws = web.WebSocketResponse(
+            # frames are small and the link is local: inflating each costs more than it saves
+            compress=False,
+            max_msg_size=2 * self.cfg.max_message_bytes + ENGINEIO_OVERHEAD_BYTES,
+            autoping=True,
+        )
+        await ws.prepare(request)
+        old = self._input_sockets.get(sid)
+        self._input_sockets[sid] = ws
+        counts = self._input_counts
+        counts["opened"] += 1
+        if old is not None:
+            counts["replaced"] += 1
+            await old.close(code=WS_CLOSE_REPLACED, message=b"replaced by a newer input socket")
+        try:
+            await self._input_messages(sid, ws)
+        finally:
+            if self._input_sockets.get(sid) is ws:
+                del self._input_sockets[sid]
+            counts["closed"] += 1
+        return ws
+
+    async def _input_messages(self, sid: str, ws: web.WebSocketResponse) -> None:
+        counts = self._input_counts
+        clock = self._clock_ns
+        events = EVENTS
+        sep = INPUT_SOCKET_SEP
+        while True:
+            msg = await ws.receive()
+            kind = msg.type
+            if kind is WSMsgType.TEXT:
+                now_ns = clock()
+                counts["messages"] += 1
+                event, found, payload = msg.data.partition(sep)
+                if found and event in events:
+                    self.handle_payload(sid, event, payload, now_ns)
+                    continue
+                counts["bad_event"] += 1
+                self._rlog.warning(
+                    "ws_bad_event", now_ns, "input socket of %s: message without a known "
+                    "event name (expected controller-data or hand-data, a newline, the payload):"
+                    " dropped", sid,
+                )  # fmt: skip
+            elif kind is WSMsgType.BINARY:
+                counts["messages"] += 1
+                counts["binary"] += 1
+                self._rlog.warning(
+                    "ws_binary", clock(), "input socket of %s: binary message dropped", sid
+                )
+            elif kind is WSMsgType.ERROR:
+                # a message beyond max_msg_size (1009), a protocol error: close, say why
+                exc = ws.exception()
+                code = getattr(exc, "code", None)
+                if code == WSCloseCode.MESSAGE_TOO_BIG:
+                    counts["too_large_closed"] += 1
+                self._rlog.warning("ws_error", clock(), "input socket of %s closed: %s", sid, exc)
+                with contextlib.suppress(Exception):
+                    await ws.close(
+                        code=code if isinstance(code, int) else WSCloseCode.PROTOCOL_ERROR,
+                        message=str(exc)[:100].encode(),
+                    )
+                return
+            else:  # CLOSE, CLOSING, CLOSED
+                return
+
+    def _refuse_ws(
+        self, reason: str, request: web.Request, status: int, message: str
+    ) -> web.Response:
+        self._reject(reason)
+        self._rlog.warning(
+            reason, self._clock_ns(), "input socket from %s refused (%s): %s",
+            request.remote or "?", reason, message,
+        )  # fmt: skip
+        return web.json_response({"error": message}, status=status)
+
+    def _close_input_socket(self, sid: str) -> None:
+        ws = self._input_sockets.pop(sid, None)
+        if ws is not None:
+            task = asyncio.ensure_future(
+                ws.close(code=WS_CLOSE_LEFT, message=b"the Socket.IO client left")
+            )
+            self._background.add(task)
+            task.add_done_callback(self._background.discard)
 
     def _admit(self, sid: str, event: str, stream: str, now_ns: int) -> _Client | None:
         """Controller and rate checks; None (and counted) when the message is dropped."""

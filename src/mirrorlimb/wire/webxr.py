@@ -2,13 +2,14 @@
 
 A payload (paper Table 1 / Table 2 JSON + ``seq``) is parsed and validated by
 :mod:`mirrorlimb.wire.schema` and converted to the robot frame by :mod:`mirrorlimb.wire.frames`.
-No sockets: the web transport and replay both call :func:`decode_payload`.
+No sockets: the web transport and replay both call :func:`decode_payload`, which tries the
+compiled common case first (:mod:`mirrorlimb.wire.typed`) and otherwise the reference decoders.
 """
 
 from __future__ import annotations
 
 from mirrorlimb.errors import ProtocolError
-from mirrorlimb.wire import frames, schema
+from mirrorlimb.wire import frames, schema, typed
 
 EVENT_HANDLE = "controller-data"
 EVENT_HAND = "hand-data"
@@ -33,6 +34,25 @@ def decode_payload(
     ``source`` is ``"socketio:controller-data"`` or ``"socketio:hand-data"`` (as recorded by
     :meth:`InputHub.raw`). Raises :class:`ProtocolError` (with ``.reason``) on bad input.
     """
+    if len(payload) > max_bytes:
+        raise ProtocolError("too_large", f"payload of {len(payload)} bytes exceeds {max_bytes}")
+    # the common case in one compiled pass; None: the reference decoders below decide
+    if source == SOURCE_HANDLE:
+        fast: schema.HandleFrame | schema.HandFrame | None = typed.handle_frame(payload)
+    elif source == SOURCE_HAND:
+        fast = typed.hand_frame(payload)
+    else:
+        fast = None
+    if fast is not None:
+        return fast
+    return decode_payload_reference(source, payload, max_bytes)
+
+
+def decode_payload_reference(
+    source: str, payload: str | bytes, max_bytes: int = 65536
+) -> schema.HandleFrame | schema.HandFrame:
+    """:func:`decode_payload` without the compiled fast path (:mod:`mirrorlimb.wire.typed`):
+    the reference it must agree with."""
     obj = schema.parse_json(payload, max_bytes)
     if source == SOURCE_HANDLE:
         return frames.handle_frame_webxr_to_robot(schema.decode_handle_frame(obj))
