@@ -18,8 +18,8 @@ SyntheticHandSender`) for the whole run:
 - **every 10 s, garbage**: 32 datagrams of random bytes and 8 real hand packets with a flipped
   tag byte on the UDP port, and malformed payloads on both Socket.IO events from the
   controlling client (not JSON, wrong types, NaN, a zero quaternion, a payload above
-  ``server.max_message_bytes``, random binary), 20 ms apart so they meet the decoder rather
-  than the rate cap;
+  ``server.max_message_bytes``, random binary), then the same on its input socket (and two
+  messages naming no event), 20 ms apart so they meet the decoder rather than the rate cap;
 - **episodes rotate** every 60 s (--quick: 15 s) through ``POST /api/record/stop`` and
   ``/start``. Around each rotation the operator releases both arms (squeeze let go, ``engage
   false``) for 0.3 s: an episode opened while an arm is engaged does not replay exactly
@@ -123,6 +123,7 @@ class _Operator:
 
     engaged: bool = False
     sio: Any = None
+    ws: Any = None
     counts: dict[str, int] = field(
         default_factory=lambda: {
             "controller_connections": 0,
@@ -132,6 +133,7 @@ class _Operator:
             "udp_garbage_datagrams": 0,
             "udp_bad_tag_packets": 0,
             "sio_malformed_payloads": 0,
+            "ws_malformed_messages": 0,
             "rotations": 0,
         }
     )
@@ -186,10 +188,12 @@ async def _controller_task(op: _Operator, port: int, cafile: str, plan: Plan, t_
         await ctl.connect()
         op.counts["controller_connections"] += 1
         op.sio = ctl.sio
+        op.ws = ctl.ws
         try:
             await ctl.run(script, min(plan.reconnect_s, t_end - time.monotonic()))
         finally:
             op.sio = None
+            op.ws = None
             op.counts["controller_frames"] += ctl.sent
             await ctl.close()
 
@@ -222,6 +226,19 @@ async def _garbage_task(op: _Operator, udp_port: int, plan: Plan, t_end: float) 
                 with contextlib.suppress(Exception):  # a connection closing under us
                     await sio.emit(event, payload)
                     op.counts["sio_malformed_payloads"] += 1
+                await asyncio.sleep(0.02)
+            # the same on the input socket, and messages that are not "<event>\n<payload>"
+            ws_messages = [*_malformed_sio(), ("", "no event name"), ("camera-data", "{}")]
+            for event, payload in ws_messages:
+                ws = op.ws
+                if ws is None or ws.closed:
+                    break
+                with contextlib.suppress(Exception):
+                    if isinstance(payload, bytes):
+                        await ws.send_bytes(event.encode() + b"\n" + payload)
+                    else:
+                        await ws.send_str(f"{event}\n{payload}" if event else payload)
+                    op.counts["ws_malformed_messages"] += 1
                 await asyncio.sleep(0.02)
     finally:
         sock.close()
