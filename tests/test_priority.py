@@ -187,3 +187,47 @@ def test_pacer_lets_a_due_tick_run_first() -> None:
     before = pacer.waits
     pacer.wait_for_room(1_000_000)
     assert pacer.waits == before
+
+
+def test_pacer_counts_a_requested_step_as_busy_until_it_is_taken() -> None:
+    pacer = priority.TickPacer()
+    pacer.tick_finished(time.monotonic_ns() + 10**9)  # next tick far away: room
+    assert pacer.delay_ns(100_000) == 0 and not pacer.requested()
+    pacer.request()  # input arrived: the control thread is woken, not yet running
+    assert pacer.requested() and pacer.delay_ns(100_000) == pacer.STEP_GUESS_NS
+    pacer.request()
+    pacer.take_requests()  # the control thread serves both
+    assert not pacer.requested() and pacer.delay_ns(100_000) == 0
+    pacer.request()
+    pacer.REQUEST_STALE_NS = 0  # a request nobody takes (a stalled loop) is not waited on
+    assert not pacer.requested() and pacer.delay_ns(100_000) == 0
+    pacer.REQUEST_STALE_NS = 10**10
+    assert pacer.requested()
+    pacer.stopped()  # the loop ended: nothing to wait for
+    assert not pacer.requested() and pacer.delay_ns(100_000) == 0
+    pacer.wait_for_room(10**9)  # threads' waits are about ticks only
+    assert pacer.waits == 0
+
+
+def test_a_woken_control_loop_takes_its_request(g1: Any) -> None:
+    from mirrorlimb import config
+    from mirrorlimb.control.pipeline import Pipeline
+    from mirrorlimb.daemon import ControlLoop
+    from mirrorlimb.inputs.hub import InputHub
+
+    loop = ControlLoop(Pipeline(config.from_dict({}), g1, InputHub()))
+    pacer = loop.pacer
+    pacer.REQUEST_STALE_NS = 10**10  # however slow the machine, only taking it ends it
+    loop.start()
+    try:
+        for n in range(1, 21):
+            loop.wake()  # what the input hub calls on each sample
+            assert pacer.requests == n
+            for _ in range(500):
+                if not pacer.requested():
+                    break
+                time.sleep(0.002)
+            assert pacer.taken == n and not pacer.requested()
+    finally:
+        loop.stop()
+    assert not loop.running and not pacer.requested()

@@ -178,6 +178,8 @@ class ControlLoop:
 
     def wake(self) -> None:
         """A sample arrived (the input hub calls this): run a control step on it now."""
+        if self._pace:
+            self.pacer.request()  # the event loop's work waits for that step (TickPacer)
         self._wake.set()
 
     def _loop(self) -> None:
@@ -190,6 +192,8 @@ class ControlLoop:
             if now < next_ns:
                 if wake.wait((next_ns - now) / NS):
                     wake.clear()  # before the step's snapshot: a later sample wakes again
+                    if self._pace:
+                        self.pacer.take_requests()
                     if self.on_input and not self._stop.is_set():
                         self._input_step(next_ns)
                 continue

@@ -150,7 +150,17 @@ class TickPacer:
     The control loop calls :meth:`tick_started` and :meth:`tick_finished` (with the time of
     the next tick); a background thread calls :meth:`wait_for_room` before a piece of work
     that holds the GIL for up to ``need_ns``. All times are ``time.monotonic_ns``.
+
+    A control step on input arrival is announced before it runs: the event loop's thread calls
+    :meth:`request` as it wakes the control thread (which then still has to get a CPU and the
+    GIL), the control thread :meth:`take_requests` as it clears its wake-up. Between the two,
+    :meth:`delay_ns` (the event loop's own work) says "not now" as during a tick.
     """
+
+    #: A request not taken after this long is not waited for (a stalled or stopped loop).
+    REQUEST_STALE_NS = 20_000_000
+    #: What :meth:`delay_ns` answers while a step is requested or running: about one step.
+    STEP_GUESS_NS = 1_000_000
 
     #: The longest a background thread waits (a stopped or stalled loop never blocks it).
     MAX_WAIT_S = 0.02
@@ -164,6 +174,10 @@ class TickPacer:
         self._idle.set()
         self._next_tick_ns = 0  # 0: no tick scheduled (no loop): never wait
         self.waits = 0  # how often a background thread waited for a tick
+        # steps requested (event loop thread) and taken (control thread): busy while unequal
+        self.requests = 0
+        self.taken = 0
+        self._request_ns = 0
 
     def tick_started(self) -> None:
         self._idle.clear()
@@ -172,17 +186,38 @@ class TickPacer:
         self._next_tick_ns = next_tick_ns
         self._idle.set()
 
+    def request(self) -> None:
+        """A control step was asked for (input arrived; called by the one thread that wakes
+        the control loop): busy until the control thread takes it."""
+        self._request_ns = time.monotonic_ns()
+        self.requests += 1
+
+    def take_requests(self) -> None:
+        """The control thread is about to serve every request made so far."""
+        self.taken = self.requests
+
+    def requested(self) -> bool:
+        """Whether a step was requested and not yet taken (and not for long: see
+        ``REQUEST_STALE_NS``)."""
+        return self.requests != self.taken and (
+            time.monotonic_ns() - self._request_ns < self.REQUEST_STALE_NS
+        )
+
     def stopped(self) -> None:
         """The loop ended: nothing to wait for any more."""
         self._next_tick_ns = 0
+        self.taken = self.requests
         self._idle.set()
 
     def delay_ns(self, need_ns: int) -> int:
         """For asyncio code, which must not block: 0 when there is room for ``need_ns`` of
-        work now, else how long to sleep before asking again."""
+        work now, else how long to sleep before asking again. No room while a tick or a step
+        runs, is requested, or is due within ``need_ns``."""
         nxt = self._next_tick_ns
         if not nxt:
             return 0
+        if self.requested():
+            return self.STEP_GUESS_NS
         now = time.monotonic_ns()
         if self._idle.is_set():
             if now + need_ns < nxt or now > nxt + self.LATE_NS:
