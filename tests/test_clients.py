@@ -95,6 +95,7 @@ def tables(d: Daemon) -> dict[str, int]:
     return {
         "clients": len(web.client_sids),
         "scene_subscribers": d.scene.subscribers,
+        "scene_fanout_members": len(d.scene.observers),
         "camera_viewers": d.feedback.camera_viewers,
         "sio_environ": len(web.sio.environ),
         "sio_room_members": sum(len(members) for members in rooms.values()),
@@ -191,6 +192,7 @@ async def test_connections_coming_and_going_leave_no_state_and_keep_the_controll
             assert sid is not None
             before = tables(d)
             assert before["clients"] == 1 and before["scene_subscribers"] == 1
+            assert before["scene_fanout_members"] == 1
             # 120 visits, 20 at a time (every fifth refused, every third of the rest abrupt)
             for start in range(0, 120, 20):
                 await asyncio.gather(

@@ -3,8 +3,9 @@
 :class:`FeedbackChannel` sends to the clients in the scene room (``scene-subscribe``):
 
 - ``scene-targets`` (binary, :mod:`mirrorlimb.wire.scene_targets`): per arm the teleop target
-  and whether the arm reached it, ``TARGETS_RATE_HZ`` times a second when the control loop
-  published a new snapshot; the page draws a ghost wrist at a target not reached;
+  and whether the arm reached it, ``TARGETS_RATE_HZ`` times a second to the controller's page
+  when the control loop published a new snapshot; the page draws a ghost wrist at a target
+  not reached;
 - ``hud`` (JSON, ``HUD_RATE_HZ``): the HUD's subset of the status (arms, recording, input
   health, task), from the ``hud_state`` callable;
 - ``haptic`` (JSON ``{side, kind}``): cues queued by :meth:`queue_haptic` (thread-safe; the
@@ -17,6 +18,11 @@
   width, height, rate_hz}``, or ``{camera: null}`` when the robot has no camera or cameras
   are off); ``{"on": false}`` stops it. Images come from :meth:`offer_camera` (any thread),
   at most ``CAMERA_MAX_HZ`` a second.
+
+Observers (every subscribed page but the controller's) get ``scene-targets`` and ``hud``
+through the scene channel's observer fan-out (:class:`~mirrorlimb.transport.scene.
+ObserverFanout`), in their turns: targets at the scene's observer rate (15 Hz), the HUD at
+``HUD_RATE_HZ``; each time the newest, never one twice.
 
 This module never touches MuJoCo or the control loop's state directly.
 """
@@ -32,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from mirrorlimb.control.feedback import ArmTargets
-from mirrorlimb.transport.scene import ROOM, SceneChannel, SenderTask
+from mirrorlimb.transport.scene import SceneChannel, SenderTask
 from mirrorlimb.wire.scene_targets import TargetEncoder
 
 log = logging.getLogger(__name__)
@@ -129,19 +135,20 @@ class FeedbackChannel(SenderTask):
             "camera_viewers": len(self._camera_sids),
         }
 
-    async def _emit_scene(self, event: str, data: Any, observers: bool) -> None:
-        if await self.scene.emit(event, data, observers=observers):
+    async def _emit_controller(self, event: str, data: Any) -> None:
+        if await self.scene.emit_controller(event, data):
             self.sent[event] += 1
 
-    async def _emit(self, event: str, data: Any, room: str = ROOM) -> None:
+    async def _emit(self, event: str, data: Any, room: str) -> None:
         await self.scene.web.sio.emit(event, data, room=room)
         self.sent[event] += 1
 
     async def _sender(self) -> None:
         period_s = 1.0 / TARGETS_RATE_HZ
         hud_every = max(1, round(TARGETS_RATE_HZ / HUD_RATE_HZ))
-        observer_rate = self.scene.rate_hz / self.scene.observer_every
-        observer_every = max(1, round(TARGETS_RATE_HZ / min(TARGETS_RATE_HZ, observer_rate)))
+        observers = self.scene.observers
+        # the HUD on every n-th of an observer's turns (15 Hz / 5 Hz)
+        hud_turns = max(1, round(self.scene.observer_rate_hz / HUD_RATE_HZ))
         loop = asyncio.get_running_loop()
         next_t = loop.time()
         last_seq = 0
@@ -170,11 +177,14 @@ class FeedbackChannel(SenderTask):
             try:
                 while self._haptics:  # the operator's controllers only
                     side, kind = self._haptics.popleft()
-                    await self._emit_scene(EVENT_HAPTIC, {"side": side, "kind": kind}, False)
+                    await self._emit_controller(EVENT_HAPTIC, {"side": side, "kind": kind})
                 last_seq, msg = self.encode_targets(last_seq)
-                if msg is not None:  # observers at their scene rate
-                    await self._emit_scene(EVENT_TARGETS, msg, step % observer_every == 0)
+                if msg is not None:
+                    await self._emit_controller(EVENT_TARGETS, msg)
+                    observers.post(EVENT_TARGETS, msg)  # written in the observers' turns
                 if step % hud_every == 0:
-                    await self._emit(EVENT_HUD, self._hud_state())
+                    hud = self._hud_state()
+                    await self._emit_controller(EVENT_HUD, hud)
+                    observers.post(EVENT_HUD, hud, every=hud_turns)
             except Exception:
                 log.exception("feedback send failed")

@@ -11,8 +11,19 @@ starts) and adds
   arms' end-effector sites, the teleop's ``motion_scale``, the placement settings, the stream
   rate and format);
 - Socket.IO ``scene-poses`` (server -> subscribed clients): the newest body poses, binary
-  (:mod:`mirrorlimb.wire.scene_poses`), ``rate_hz`` times a second while someone is subscribed and
-  the control loop has published a new snapshot.
+  (:mod:`mirrorlimb.wire.scene_poses`), ``rate_hz`` times a second to the controller's page
+  while it is subscribed and the control loop has published a new snapshot; to every other
+  subscribed page (an observer) at ``observer_rate_hz``, through the :class:`ObserverFanout`.
+
+Observers are spread over the pose ticks: each is in one of ``observer_every`` groups and each
+tick is one group's turn, so a tick writes to about ``1/observer_every`` of them instead of
+every ``observer_every``-th tick writing to all. A turn is written in chunks of
+``FANOUT_CHUNK`` observers by a task of its own (the controller's page never waits for it),
+and a chunk starts only when no control step is running, requested or due
+(:class:`~mirrorlimb.priority.TickPacer`): while the event loop's thread holds the interpreter
+lock writing to observers, a control step woken by input waits for it. The feedback channel
+(:mod:`mirrorlimb.transport.feedback`) hands its observer messages (targets, HUD) to the same
+fan-out, which writes them in the same turns.
 
 Poses come from :class:`~mirrorlimb.sim.scene_export.BodyPoses`, which the control thread fills;
 this module never touches MuJoCo.
@@ -25,6 +36,7 @@ import contextlib
 import logging
 import time
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -42,6 +54,14 @@ EVENT_INFO = "scene-info"
 EVENT_POSES = "scene-poses"
 ROOM = "scene"
 GLB_MIME = "model/gltf-binary"
+#: observers written per send call of a fan-out turn (the fan-out looks for room between
+#: control steps before each chunk: an input step woken meanwhile waits at most one chunk)
+FANOUT_CHUNK = 4
+#: the room a chunk asks the pacer for (a chunk of poses, targets and HUD: ~0.2 ms here)
+FANOUT_NEED_NS = 300_000
+#: the longest a turn's chunks wait for room in all, in scene periods (a control thread that
+#: is always busy delays observers by at most this, and no turn runs into the next)
+FANOUT_WAIT_PERIODS = 0.5
 
 
 class SenderTask:
@@ -66,6 +86,185 @@ class SenderTask:
             task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await task
+
+
+@dataclass(eq=False)
+class _Observer:
+    sid: str
+    group: int
+    slot: int  # its place in the group (the lowest free): spreads streams with every > 1
+    seen: dict[str, int] = field(default_factory=dict)  # event -> the last post it got
+    due_turn: dict[str, int] = field(default_factory=dict)  # event -> its next due turn
+
+    def wants(self, event: str, post: int, turn: int, every: int) -> bool:
+        """Whether post ``post`` of ``event`` is new to it and its group's turn ``turn`` is
+        (or is past) its turn for ``event``; the first one by slot, so that a group's
+        observers take turns."""
+        if self.seen.get(event) == post:
+            return False
+        nxt = self.due_turn.get(event)
+        return (turn + self.slot) % every == 0 if nxt is None else turn >= nxt
+
+    def got(self, event: str, post: int, turn: int, every: int) -> None:
+        self.seen[event] = post
+        self.due_turn[event] = turn + every
+
+
+class ObserverFanout(SenderTask):
+    """The observers' share of the scene channel's streams, spread over its ticks.
+
+    Each observer is in one of ``groups`` groups, assigned when it joins (the smallest group,
+    and in it the lowest free slot) and kept until it leaves: observers joining and leaving
+    never move the others, so every observer keeps its rate. :meth:`turn` (the scene's tick)
+    hands a group its turn with that tick's poses message; the fan-out task then writes, to the
+    group's observers, that message and the newest of every stream :meth:`post`-ed since each
+    observer's last turn (posted with ``every`` > 1: on every ``every``-th of an observer's
+    turns, the group's observers spread over those by slot). Turns are written oldest first; a
+    group whose previous turn is still waiting (a loop far behind) has it replaced by the new
+    one. The controller's page (``web.controller_sid``) is skipped: it has its own full-rate
+    stream.
+    """
+
+    TASK_NAME = "scene-observers"
+
+    def __init__(self, web_server: WebServer, groups: int, period_s: float) -> None:
+        self.web = web_server
+        self.groups = max(1, groups)
+        self.max_wait_s = FANOUT_WAIT_PERIODS * period_s
+        self._members: list[dict[str, _Observer]] = [{} for _ in range(self.groups)]
+        self._by_sid: dict[str, _Observer] = {}
+        self._turns = [0] * self.groups  # turns written per group
+        self._due: dict[int, tuple[str, Any]] = {}  # group -> (event, data), oldest first
+        self._posts: dict[str, tuple[int, Any, int]] = {}  # event -> (post count, data, every)
+        self._ready = asyncio.Event()
+        self._task: asyncio.Task[None] | None = None
+        self.sent: dict[str, int] = {}  # event -> messages written (one per observer)
+        self.bytes_sent: dict[str, int] = {}  # event -> bytes of binary messages written
+        self.turns = 0
+        self.coalesced = 0  # turns replaced before they were written
+        self.waits = 0  # chunks that waited for room between control steps
+        self.largest_turn = 0  # the most observers one turn wrote to
+
+    # -- membership (the scene room's, mirrored) -----------------------------------------------
+
+    def add(self, sid: str) -> None:
+        """``sid`` subscribed (idempotent)."""
+        if sid in self._by_sid:
+            return
+        group = min(range(self.groups), key=lambda g: len(self._members[g]))
+        members = self._members[group]
+        taken = {ob.slot for ob in members.values()}
+        ob = _Observer(sid, group, next(k for k in range(len(members) + 1) if k not in taken))
+        members[sid] = ob
+        self._by_sid[sid] = ob
+
+    def discard(self, sid: str) -> None:
+        """``sid`` left (idempotent)."""
+        ob = self._by_sid.pop(sid, None)
+        if ob is not None:
+            del self._members[ob.group][sid]
+
+    def group_of(self, sid: str) -> tuple[int, int] | None:
+        """(group, slot) of a member, None if it is none."""
+        ob = self._by_sid.get(sid)
+        return None if ob is None else (ob.group, ob.slot)
+
+    @property
+    def group_sizes(self) -> list[int]:
+        return [len(m) for m in self._members]
+
+    def __len__(self) -> int:
+        return len(self._by_sid)
+
+    # -- what to send --------------------------------------------------------------------------
+
+    def post(self, event: str, data: Any, every: int = 1) -> None:
+        """The newest message of ``event`` for observers, written at their next turn (or every
+        ``every``-th turn); a newer post replaces one not yet written."""
+        count = self._posts[event][0] + 1 if event in self._posts else 1
+        self._posts[event] = (count, data, max(1, every))
+
+    def turn(self, group: int, event: str, data: Any) -> None:
+        """Group ``group`` (mod ``groups``) is due ``event`` with ``data`` (and the posts)."""
+        group %= self.groups
+        if not self._members[group]:
+            return
+        if group in self._due:
+            self.coalesced += 1
+        self._due[group] = (event, data)
+        self._ready.set()
+
+    def snapshot(self) -> dict[str, Any]:
+        return {
+            "observers": len(self._by_sid),
+            "groups": self.group_sizes,
+            "turns": self.turns,
+            "coalesced": self.coalesced,
+            "waits": self.waits,
+            "largest_turn": self.largest_turn,
+            "sent": dict(self.sent),
+        }
+
+    # -- writing -------------------------------------------------------------------------------
+
+    async def _sender(self) -> None:
+        while True:
+            await self._ready.wait()
+            self._ready.clear()
+            while self._due:
+                group = next(iter(self._due))
+                event, data = self._due.pop(group)
+                try:
+                    await self._write_turn(group, event, data)
+                except Exception:
+                    log.exception("observer fan-out failed")
+
+    async def _write_turn(self, group: int, event: str, data: Any) -> None:
+        ctl = self.web.controller_sid
+        turn = self._turns[group]
+        self._turns[group] += 1
+        obs = [ob for ob in self._members[group].values() if ob.sid != ctl]
+        if not obs:
+            return
+        self.turns += 1
+        self.largest_turn = max(self.largest_turn, len(obs))
+        posts = list(self._posts.items())
+        deadline = asyncio.get_running_loop().time() + self.max_wait_s
+        for start in range(0, len(obs), FANOUT_CHUNK):
+            if start:
+                await asyncio.sleep(0)  # the last chunk's writers run before the next
+            await self._room(deadline)
+            chunk = [ob for ob in obs[start : start + FANOUT_CHUNK] if ob.sid in self._by_sid]
+            if not chunk:
+                continue
+            await self._send(event, data, [ob.sid for ob in chunk])
+            for name, (count, post, every) in posts:
+                due = [ob for ob in chunk if ob.wants(name, count, turn, every)]
+                if due:
+                    await self._send(name, post, [ob.sid for ob in due])
+                    for ob in due:
+                        ob.got(name, count, turn, every)
+
+    async def _send(self, event: str, data: Any, to: list[str]) -> None:
+        await self.web.sio.emit(event, data, to=to)
+        self.sent[event] = self.sent.get(event, 0) + len(to)
+        if isinstance(data, bytes):
+            self.bytes_sent[event] = self.bytes_sent.get(event, 0) + len(data) * len(to)
+
+    async def _room(self, deadline: float) -> None:
+        """Wait until no control step is running, requested or due within
+        ``FANOUT_NEED_NS``, or until ``deadline`` (the loop's clock)."""
+        pacer = self.web.pacer
+        if pacer is None:
+            return
+        loop = asyncio.get_running_loop()
+        waited = False
+        while (d := pacer.delay_ns(FANOUT_NEED_NS)) > 0 and loop.time() < deadline:
+            waited = True
+            # uvloop's timers have 1 ms resolution; a shorter sleep would be no sleep at all
+            await asyncio.sleep(max(d / 1e9, 0.001))
+        if waited:
+            self.waits += 1
 
 
 class SceneChannel(SenderTask):
@@ -94,8 +293,11 @@ class SceneChannel(SenderTask):
         self.export = export
         self.poses = poses
         self.rate_hz = rate_hz
-        # observers (every page but the controller's) get every n-th message
+        # observers (every page but the controller's) get every n-th message: each observer in
+        # one of n groups, one group's turn per tick
         self.observer_every = max(1, round(rate_hz / (observer_rate_hz or rate_hz)))
+        self.observer_rate_hz = rate_hz / self.observer_every
+        self.observers = ObserverFanout(web_server, self.observer_every, 1.0 / rate_hz)
         self._wall_ms = wall_ms
         self._encoder = pose_stream.PoseEncoder(poses.n)
         self._pos = np.zeros((poses.n, 3))
@@ -116,23 +318,28 @@ class SceneChannel(SenderTask):
         web_server.app.router.add_get(ROUTE_GLB, self._glb)
         web_server.sio.on(EVENT_SUBSCRIBE, self._subscribe)
         # Socket.IO leaves rooms by itself on disconnect; the set only mirrors the room.
-        web_server.disconnect_hooks.append(self._subscribers.discard)
+        web_server.disconnect_hooks.append(self._unsubscribe)
 
-    async def emit(self, event: str, data: Any, *, observers: bool = True) -> int:
-        """Send ``event`` to the subscribed controller page, and to the subscribed observers
-        when ``observers``; returns how many clients it went to."""
-        subs = self._subscribers
+    def _unsubscribe(self, sid: str) -> None:
+        self._subscribers.discard(sid)
+        self.observers.discard(sid)
+
+    async def start(self) -> None:
+        await super().start()
+        await self.observers.start()
+
+    async def close(self) -> None:
+        await super().close()
+        await self.observers.close()
+
+    async def emit_controller(self, event: str, data: Any) -> bool:
+        """Send ``event`` to the controller's page if it is subscribed; whether it was.
+        Observers get theirs through :attr:`observers` (:meth:`ObserverFanout.post`)."""
         ctl = self.web.controller_sid
-        sio = self.web.sio
-        n = 0
-        if ctl is not None and ctl in subs:
-            await sio.emit(event, data, to=ctl)
-            n = 1
-        others = len(subs) - n
-        if observers and others > 0:
-            await sio.emit(event, data, room=ROOM, skip_sid=ctl)
-            n += others
-        return n
+        if ctl is None or ctl not in self._subscribers:
+            return False
+        await self.web.sio.emit(event, data, to=ctl)
+        return True
 
     @property
     def subscribers(self) -> int:
@@ -146,11 +353,13 @@ class SceneChannel(SenderTask):
     def snapshot(self) -> dict[str, Any]:
         return {
             "subscribers": len(self._subscribers),
-            "messages": self.sent,
-            "bytes": self.bytes_sent,
+            # pose messages written (to the controller's page and to each observer), bytes
+            "messages": self.sent + self.observers.sent.get(EVENT_POSES, 0),
+            "bytes": self.bytes_sent + self.observers.bytes_sent.get(EVENT_POSES, 0),
             "message_bytes": pose_stream.message_bytes(self.poses.n),
             "rate_hz": self.rate_hz,
-            "observer_rate_hz": self.rate_hz / self.observer_every,
+            "observer_rate_hz": self.observer_rate_hz,
+            "fanout": self.observers.snapshot(),
             "triangles": self.export.triangles,
             "glb_bytes": len(self.export.glb),
         }
@@ -166,6 +375,7 @@ class SceneChannel(SenderTask):
         if sid not in self.web.client_sids:
             return
         self._subscribers.add(sid)
+        self.observers.add(sid)  # every subscriber: whoever controls is skipped when due
         await self.web.sio.enter_room(sid, ROOM)
         await self.web.sio.emit(EVENT_INFO, self._info, to=sid)
 
@@ -199,9 +409,10 @@ class SceneChannel(SenderTask):
                 last_seq, msg = self.encode_latest(last_seq)
                 if msg is None:
                     continue
-                to = await self.emit(EVENT_POSES, msg, observers=step % self.observer_every == 0)
+                if await self.emit_controller(EVENT_POSES, msg):
+                    self.sent += 1
+                    self.bytes_sent += len(msg)
+                # this tick's group of observers, written by the fan-out's own task
+                self.observers.turn(step, EVENT_POSES, msg)
             except Exception:
                 log.exception("scene-poses send failed")
-                continue
-            self.sent += 1
-            self.bytes_sent += len(msg) * to
