@@ -218,6 +218,7 @@ def test_a_woken_control_loop_takes_its_request(g1: Any) -> None:
     loop = ControlLoop(Pipeline(config.from_dict({}), g1, InputHub()))
     pacer = loop.pacer
     pacer.REQUEST_STALE_NS = 10**10  # however slow the machine, only taking it ends it
+    t0 = time.monotonic_ns()
     loop.start()
     try:
         for n in range(1, 21):
@@ -228,6 +229,7 @@ def test_a_woken_control_loop_takes_its_request(g1: Any) -> None:
                     break
                 time.sleep(0.002)
             assert pacer.taken == n and not pacer.requested()
+            assert pacer.taken_ns >= t0  # when (the fan-out writes in the quiet after a step)
     finally:
         loop.stop()
     assert not loop.running and not pacer.requested()

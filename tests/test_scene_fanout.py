@@ -9,6 +9,7 @@ import io
 import itertools
 import ssl
 import struct
+import time
 from collections.abc import AsyncIterator, Callable
 from pathlib import Path
 from typing import Any
@@ -222,33 +223,50 @@ async def test_the_rotation_starves_nobody_as_observers_come_and_go(
     await _until(lambda: len(fan) == 0)
 
 
-async def test_the_fanout_waits_for_control_steps_but_not_past_its_turn(
-    daemon: Daemon, http: aiohttp.ClientSession
+#: what the control thread seems to be doing, as the pacer tells the fan-out: a step always
+#: requested (input every millisecond, never taken); a step on input that began 10 ms ago
+#: (past the quiet after it: the next input is near); one that began 1 ms ago and is done
+CONTROL = {
+    "step_requested": lambda pacer: pacer.request(),
+    "step_began_10ms_ago": lambda pacer: setattr(
+        pacer, "taken_ns", time.monotonic_ns() - 10_000_000
+    ),
+    "step_began_1ms_ago": lambda pacer: setattr(pacer, "taken_ns", time.monotonic_ns() - 1_000_000),
+}
+
+
+@pytest.mark.parametrize("control", sorted(CONTROL))
+async def test_the_fanout_waits_for_room_between_control_steps_but_not_past_its_turn(
+    daemon: Daemon, http: aiohttp.ClientSession, control: str
 ) -> None:
-    """A control step always requested (as if input arrived every millisecond, never taken):
-    each chunk waits for it (counted), but only up to its share of the tick, so observers
-    keep their rate and the controller's page its own."""
+    """Chunks wait (counted) while a step is requested and outside the quiet after a step on
+    input, but only up to their share of the tick: observers keep their rate and the
+    controller's page its own; in the quiet after a step they hardly wait."""
     fan = _fanout(daemon)
     pacer = daemon.control.pacer
     ctl = await Page(http).open(daemon)
     await _until(lambda: ctl.roles == ["controller"] and ctl.poses)
     observers = [await Page(http).open(daemon) for _ in range(4)]
     stop = asyncio.Event()
+    act = CONTROL[control]
 
-    async def busy() -> None:
+    async def pretend() -> None:
         while not stop.is_set():
-            pacer.request()
+            act(pacer)
             await asyncio.sleep(0.001)
 
-    busy_task = asyncio.create_task(busy())
+    task = asyncio.create_task(pretend())
     try:
         await _until(lambda: all(o.poses for o in observers))
         await asyncio.sleep(0.2)
-        assert pacer.requested()
         turns0, waits0 = fan.turns, fan.waits
         ctl_got, *got = await _record([ctl, *observers], 2.0)
         turns, waits = fan.turns - turns0, fan.waits - waits0
-        assert turns >= 60 and waits >= 0.8 * turns, (turns, waits)  # one chunk a turn here
+        assert turns >= 60, turns  # one chunk a turn here (at most two observers a group)
+        if control == "step_began_1ms_ago":
+            assert waits <= 0.5 * turns, (turns, waits)  # only for a tick now and then
+        else:
+            assert waits >= 0.8 * turns, (turns, waits)
         assert fan.coalesced == 0
         n_ctl = len(ctl_got["poses"])
         assert n_ctl >= 90, n_ctl
@@ -257,6 +275,6 @@ async def test_the_fanout_waits_for_control_steps_but_not_past_its_turn(
             assert _increasing(g["poses"]) and _increasing(g["targets"])
     finally:
         stop.set()
-        await busy_task
+        await task
         for p in (ctl, *observers):
             await p.sio.disconnect()

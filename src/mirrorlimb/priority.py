@@ -178,6 +178,7 @@ class TickPacer:
         self.requests = 0
         self.taken = 0
         self._request_ns = 0
+        self.taken_ns = 0  # when the control thread last took requests (a step on input began)
 
     def tick_started(self) -> None:
         self._idle.clear()
@@ -194,6 +195,7 @@ class TickPacer:
 
     def take_requests(self) -> None:
         """The control thread is about to serve every request made so far."""
+        self.taken_ns = time.monotonic_ns()
         self.taken = self.requests
 
     def requested(self) -> bool:

@@ -20,10 +20,11 @@ tick is one group's turn, so a tick writes to about ``1/observer_every`` of them
 every ``observer_every``-th tick writing to all. A turn is written in chunks of
 ``FANOUT_CHUNK`` observers by a task of its own (the controller's page never waits for it),
 and a chunk starts only when no control step is running, requested or due
-(:class:`~mirrorlimb.priority.TickPacer`): while the event loop's thread holds the interpreter
-lock writing to observers, a control step woken by input waits for it. The feedback channel
-(:mod:`mirrorlimb.transport.feedback`) hands its observer messages (targets, HUD) to the same
-fan-out, which writes them in the same turns.
+(:class:`~mirrorlimb.priority.TickPacer`) and, while input streams in, in the quiet right after
+a step on input, when the next input is furthest away: while the event loop's thread holds the
+interpreter lock writing to observers, a control step woken by input waits for it. The
+feedback channel (:mod:`mirrorlimb.transport.feedback`) hands its observer messages (targets,
+HUD) to the same fan-out, which writes them in the same turns.
 
 Poses come from :class:`~mirrorlimb.sim.scene_export.BodyPoses`, which the control thread fills;
 this module never touches MuJoCo.
@@ -62,6 +63,11 @@ FANOUT_NEED_NS = 300_000
 #: the longest a turn's chunks wait for room in all, in scene periods (a control thread that
 #: is always busy delays observers by at most this, and no turn runs into the next)
 FANOUT_WAIT_PERIODS = 0.5
+#: while input streams in (a control step on input began less than ``FANOUT_INPUT_GONE_NS``
+#: ago), chunks start only in the quiet after such a step: at most this long after it began.
+#: Input comes at the headset's frame rate (90 Hz: every 11 ms), so the next one is furthest.
+FANOUT_AFTER_STEP_NS = 5_000_000
+FANOUT_INPUT_GONE_NS = 30_000_000
 
 
 class SenderTask:
@@ -253,13 +259,20 @@ class ObserverFanout(SenderTask):
 
     async def _room(self, deadline: float) -> None:
         """Wait until no control step is running, requested or due within
-        ``FANOUT_NEED_NS``, or until ``deadline`` (the loop's clock)."""
+        ``FANOUT_NEED_NS`` and, while input streams in, it is the quiet after a step on input
+        (``FANOUT_AFTER_STEP_NS``); or until ``deadline`` (the loop's clock)."""
         pacer = self.web.pacer
         if pacer is None:
             return
         loop = asyncio.get_running_loop()
         waited = False
-        while (d := pacer.delay_ns(FANOUT_NEED_NS)) > 0 and loop.time() < deadline:
+        while loop.time() < deadline:
+            d = pacer.delay_ns(FANOUT_NEED_NS)
+            if d <= 0:
+                since = time.monotonic_ns() - pacer.taken_ns
+                if since < FANOUT_AFTER_STEP_NS or since > FANOUT_INPUT_GONE_NS:
+                    break
+                d = 1_000_000  # until the next input's step has run
             waited = True
             # uvloop's timers have 1 ms resolution; a shorter sleep would be no sleep at all
             await asyncio.sleep(max(d / 1e9, 0.001))
