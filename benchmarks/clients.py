@@ -13,8 +13,11 @@ off). Three other processes speak to it over TLS:
 - the **observers** (this script, ``--observers-proc``): ``--observers`` python-socketio
   clients with the token, each doing what an observing headset page does: connect (told
   ``role: observer``) and ``scene-subscribe``, after which the daemon sends each of them
-  ``scene-poses`` (60 Hz), ``scene-targets`` (30 Hz) and ``hud`` (5 Hz). The GLB is not
-  fetched (a page fetches it once; that is a file download, not a stream);
+  ``scene-poses`` and ``scene-targets`` at ``server.observer_scene_rate_hz`` (15 Hz) and
+  ``hud`` (5 Hz), spread over the scene's 60 Hz ticks (``transport.scene.ObserverFanout``).
+  The GLB is not fetched (a page fetches it once; that is a file download, not a stream).
+  Each observer counts what it got per event and checks the order (the binary messages'
+  sequence numbers, the HUD's stamps);
 - the **storm** (this script, ``--storm-proc``): ``--storm-hz`` connection attempts a second
   for ``STORM_S`` (5 s), in turn with no token, a wrong token and the right token (connect, then
   disconnect at once). It speaks Engine.IO 4 / Socket.IO 5 over a WebSocket by hand (open,
@@ -35,6 +38,12 @@ sleep in the daemon's loop), CPU, and the daemon's RSS (``/proc/self/statm`` eve
 before, peak, after). ``delta_vs_alone``: each window's p99 and rate minus the alone window's;
 ``met``: input-to-command p99 within ``+1 ms`` of alone and the rate within 2 %. ``rss_mb``:
 before the observers, the peak, after each storm and after everyone left.
+
+``observers``: per event, each observer's rate (min and mean over the observers, while all
+were connected: the three windows with observers and the pauses between them) and the
+messages that came out of order or twice. ``fanout`` per window: the observer fan-out's turns,
+turns replaced before they were written (a loop behind), chunks that waited for a control
+step, and the most observers one turn wrote to.
 
 ``refusals``: ``web.rejected`` (by reason) and ``web.connections`` as ``GET /api/status``
 reports them, before and after the storm; ``storm``: attempts launched, answered (accepted or
@@ -80,29 +89,44 @@ RATE_TOLERANCE = 0.02
 # -- the observers process -------------------------------------------------------------------
 
 
+EVENTS = ("scene-poses", "scene-targets", "hud")
+
+
 async def _observers(port: int, cafile: str, n: int) -> None:
     """Connect ``n`` observers and subscribe them; print ``ready N``; on ``stop`` (stdin),
     disconnect and print one JSON line of what they received."""
+    import struct
+
     import aiohttp
     import socketio
 
     ctx = ssl.create_default_context(cafile=cafile)
-    counts = [{"scene-poses": 0, "scene-targets": 0, "hud": 0, "role": ""} for _ in range(n)]
+    counts: list[dict[str, Any]] = [
+        {**dict.fromkeys(EVENTS, 0), "role": "", "disorder": 0, "last": {}} for _ in range(n)
+    ]
     session = aiohttp.ClientSession(connector=aiohttp.TCPConnector(ssl=ctx, limit=0))
     clients: list[Any] = []
 
     def on(k: int, event: str) -> Any:
+        mine = counts[k]
+        last = mine["last"]
+
         async def handler(data: Any = None) -> None:
             if event == "role":
-                counts[k]["role"] = data.get("role", "")
-            else:
-                counts[k][event] += 1
+                mine["role"] = data.get("role", "")
+                return
+            mine[event] += 1
+            # order: the binary messages' sequence number (u32 at offset 4), the HUD's stamp
+            key = struct.unpack_from("<I", data, 4)[0] if event != "hud" else data["t_unix_ms"]
+            if event in last and key <= last[event]:
+                mine["disorder"] += 1
+            last[event] = key
 
         return handler
 
     async def connect(k: int) -> None:
         c = socketio.AsyncClient(http_session=session, reconnection=False)
-        for event in ("scene-poses", "scene-targets", "hud", "role"):
+        for event in (*EVENTS, "role"):
             c.on(event, on(k, event))
         await c.connect(
             f"https://127.0.0.1:{port}",
@@ -117,27 +141,29 @@ async def _observers(port: int, cafile: str, n: int) -> None:
         await asyncio.gather(*(connect(k) for k in range(start, min(n, start + 10))))
     print(f"ready {len(clients)}", flush=True)
     t0 = time.monotonic()
-    first = [dict(c) for c in counts]
+    first = [{e: c[e] for e in EVENTS} for c in counts]
     await asyncio.to_thread(sys.stdin.readline)
     held_s = time.monotonic() - t0
+    got = [{e: c[e] - f[e] for e in EVENTS} for c, f in zip(counts, first, strict=True)]
     for c in clients:
         with contextlib.suppress(Exception):
             await c.disconnect()
     await session.close()
-    poses = [c["scene-poses"] - f["scene-poses"] for c, f in zip(counts, first, strict=True)]
     print(
         json.dumps(
             {
                 "connected": len(clients),
                 "roles": sorted({str(c["role"]) for c in counts}),
                 "held_s": round(held_s, 2),
-                "scene_poses_per_s_per_observer": {
-                    "min": round(min(poses) / held_s, 1),
-                    "mean": round(float(np.mean(poses)) / held_s, 1),
+                "per_s_per_observer": {
+                    e: {
+                        "min": round(min(g[e] for g in got) / held_s, 2),
+                        "mean": round(float(np.mean([g[e] for g in got])) / held_s, 2),
+                    }
+                    for e in EVENTS
                 },
-                "hud_total": sum(int(c["hud"]) for c in counts),
+                "out_of_order_or_twice": sum(int(c["disorder"]) for c in counts),
                 "process_cpu_s": round(time.process_time(), 2),
-                "scene_targets_total": sum(int(c["scene-targets"]) for c in counts),
             }
         ),
         flush=True,
@@ -270,7 +296,8 @@ async def _measure(
 
     stats = d.hub.stats[STREAM_HANDLE]
     frames0, drops0 = stats.frames, dict(stats.drops)
-    scene0 = d.scene.sent if d.scene is not None else 0
+    scene0 = d.scene.snapshot()["messages"] if d.scene is not None else 0
+    fan0 = _fanout(d)
     rss0 = rss.reset()
     t0 = time.perf_counter()
     w = await pipeline._window(d, probe, duration_s)
@@ -300,8 +327,17 @@ async def _measure(
             "end": round(_rss_mb(), 1),
         },
         "clients_at_end": web["clients"],
-        "scene_messages": (d.scene.sent if d.scene is not None else 0) - scene0,
+        "scene_messages": (d.scene.snapshot()["messages"] if d.scene is not None else 0) - scene0,
+        "fanout": {k: v - fan0[k] if k != "largest_turn" else v for k, v in _fanout(d).items()},
     }
+
+
+def _fanout(d: Any) -> dict[str, int]:
+    """The observer fan-out's counters (transport.scene.ObserverFanout)."""
+    if d.scene is None:
+        return {}
+    snap = d.scene.observers.snapshot()
+    return {k: snap[k] for k in ("turns", "coalesced", "waits", "largest_turn")}
 
 
 async def _line(proc: asyncio.subprocess.Process, timeout_s: float) -> str:
@@ -321,6 +357,7 @@ def _tables(d: Any) -> dict[str, int]:
         "sio_environ": len(web.sio.environ),
         "sio_room_members": sum(len(m) for m in rooms.values()),
         "scene_subscribers": d.scene.subscribers if d.scene is not None else 0,
+        "scene_fanout_members": len(d.scene.observers) if d.scene is not None else 0,
     }
 
 
