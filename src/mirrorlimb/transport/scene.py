@@ -240,7 +240,13 @@ class ObserverFanout(SenderTask):
             if start:
                 await asyncio.sleep(0)  # the last chunk's writers run before the next
             await self._room(deadline)
-            chunk = [ob for ob in obs[start : start + FANOUT_CHUNK] if ob.sid in self._by_sid]
+            # who left, or took the controller's role (its own stream), while this turn waited
+            ctl = self.web.controller_sid
+            chunk = [
+                ob
+                for ob in obs[start : start + FANOUT_CHUNK]
+                if ob.sid in self._by_sid and ob.sid != ctl
+            ]
             if not chunk:
                 continue
             await self._send(event, data, [ob.sid for ob in chunk])
