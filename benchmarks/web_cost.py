@@ -60,13 +60,11 @@ import json
 import os
 import platform
 import pstats
-import re
 import shutil
 import ssl
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -239,18 +237,11 @@ def _profile_summary(prof: cProfile.Profile, frames: int) -> dict[str, Any]:
 
 
 def _thread_cpu_s() -> dict[str, float]:
-    """CPU seconds of each Python thread of this process by name (``/proc``, 10 ms ticks)."""
-    tick_s = 1.0 / os.sysconf("SC_CLK_TCK")
-    out: dict[str, float] = {}
-    for t in threading.enumerate():
-        try:
-            with open(f"/proc/self/task/{t.native_id}/stat") as f:
-                fields = f.read().rsplit(")", 1)[1].split()
-        except (OSError, IndexError):
-            continue
-        name = re.sub(r"[-_]\d+$", "", t.name.split(" (")[0])
-        out[name] = out.get(name, 0.0) + (int(fields[11]) + int(fields[12])) * tick_s
-    return out
+    """pipeline.py's: CPU seconds of each Python thread of this process by name."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import pipeline
+
+    return pipeline._thread_cpu_s()
 
 
 class Server:

@@ -568,18 +568,23 @@ def _fast_hand(h: Any) -> Hand | None:
     if not (np.abs(norms - 1.0) <= QUAT_NORM_TOLERANCE).all():
         return None
     qa /= norms[:, None]
-    if n == 26:
-        pos = pos_all[:26]
-        quat = qa[:26]
-    else:
-        palm_p, palm_q = palm_from_webxr(pos_all, qa)
-        pos = np.empty((NUM_JOINTS, 3))
-        quat = np.empty((NUM_JOINTS, 4))
-        pos[0] = palm_p
-        quat[0] = palm_q
-        pos[1:] = pos_all[:25]
-        quat[1:] = qa[:25]
+    pos, quat = openxr_joints(pos_all, qa, n)
     return Hand(hid, handedness, Pose(pos_all[n], qa[n]), pos, quat)
+
+
+def openxr_joints(positions: F64, orientations_xyzw: F64, n: int) -> tuple[F64, F64]:
+    """The 26 OpenXR joints from the first ``n`` rows (26: OpenXR order already; 25: WebXR
+    order, the palm derived by :func:`palm_from_webxr` and put first)."""
+    if n == 26:
+        return positions[:26], orientations_xyzw[:26]
+    palm_p, palm_q = palm_from_webxr(positions, orientations_xyzw)
+    pos = np.empty((NUM_JOINTS, 3))
+    quat = np.empty((NUM_JOINTS, 4))
+    pos[0] = palm_p
+    quat[0] = palm_q
+    pos[1:] = positions[:25]
+    quat[1:] = orientations_xyzw[:25]
+    return pos, quat
 
 
 def _fast_hand_frame(obj: Any) -> HandFrame | None:

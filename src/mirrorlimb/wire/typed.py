@@ -26,7 +26,7 @@ import msgspec
 import numpy as np
 
 from mirrorlimb.wire import frames
-from mirrorlimb.wire.hand_topology import NUM_JOINTS, OPENXR_JOINT_NAMES, WRIST
+from mirrorlimb.wire.hand_topology import OPENXR_JOINT_NAMES, WRIST
 from mirrorlimb.wire.schema import (
     MAX_AXES,
     MAX_BUTTONS,
@@ -42,7 +42,7 @@ from mirrorlimb.wire.schema import (
     Handle,
     HandleFrame,
     Pose,
-    palm_from_webxr,
+    openxr_joints,
 )
 
 _Coord = Annotated[float, msgspec.Meta(ge=-MAX_COORD_M, le=MAX_COORD_M)]
@@ -211,18 +211,7 @@ def hand_frame(payload: str | bytes) -> HandFrame | None:
         qa = _unit_quats(quat_rows)
         if qa is None:
             return None
-        if n == 26:
-            pos_w = np.array(pos_rows[:26], dtype=np.float64)
-            quat_w = qa[:26]
-        else:
-            pos_all = np.array(pos_rows, dtype=np.float64)
-            palm_p, palm_q = palm_from_webxr(pos_all, qa)
-            pos_w = np.empty((NUM_JOINTS, 3))
-            quat_w = np.empty((NUM_JOINTS, 4))
-            pos_w[0] = palm_p
-            quat_w[0] = palm_q
-            pos_w[1:] = pos_all[:25]
-            quat_w[1:] = qa[:25]
+        pos_w, quat_w = openxr_joints(np.array(pos_rows, dtype=np.float64), qa, n)
         pos, quat = frames.webxr_to_robot_pose(pos_w, quat_w)
         wrist = Pose(pos[WRIST].copy(), quat[WRIST].copy())
         hands.append(Hand(h.id, h.handedness, wrist, pos, quat))
