@@ -7,6 +7,7 @@ import dataclasses
 import json
 import socket
 import ssl
+import time
 from collections.abc import AsyncIterator, Awaitable, Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -596,3 +597,25 @@ async def test_pair_command_request_pins_the_certificate(
         )
     with pytest.raises(MirrorlimbError, match="HTTP 401"):
         await asyncio.to_thread(local_daemon.request_new_code, server.port, "wrong")
+
+
+async def test_new_connections_wait_for_a_quiet_moment_between_control_steps(
+    make_server: MakeServer, clients: Callable[[], Client]
+) -> None:
+    """A connection request (and its connect handler) arriving while a control step is
+    running waits a little for it, then goes ahead; nothing waits when the loop is quiet."""
+    from mirrorlimb.priority import TickPacer
+
+    server = await make_server()
+    pacer = TickPacer()
+    pacer.tick_finished(time.monotonic_ns() + 60 * 10**9)  # a loop; its next tick far away
+    server.pacer = pacer
+    quiet = clients()
+    await quiet.connect(server.port)
+    await wait_until(lambda: quiet.roles == ["controller"])
+    assert server.web_snapshot(0)["connections"]["paced"] == 0
+    pacer.tick_started()  # a tick is running (and never ends here: _pace gives up after a few)
+    busy = clients()
+    await busy.connect(server.port)
+    await wait_until(lambda: busy.roles == ["observer"])
+    assert server.web_snapshot(0)["connections"]["paced"] == 1

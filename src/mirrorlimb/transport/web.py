@@ -115,6 +115,11 @@ RATE_BURST_S = 0.25
 PUBLIC_API_PATHS = frozenset({"/api/pair"})
 #: Engine.IO / Socket.IO packet framing around a payload (event name, brackets, prefixes).
 ENGINEIO_OVERHEAD_BYTES = 1024
+#: Socket.IO's route (python-socketio's default), and how much quiet between control steps a
+#: new connection's request and its connect handler wait for (at most a few tries, ~5 ms).
+SOCKETIO_PATH = "/socket.io/"
+CONNECT_PACE_NS = 1_000_000
+SIO_CONNECT_PACE_NS = 300_000
 #: The input socket's route, and what separates a message's event name from its payload.
 INPUT_SOCKET_PATH = "/ws/input"
 INPUT_SOCKET_SEP = "\n"
@@ -215,9 +220,10 @@ class WebServer:
         self._rejected: dict[str, int] = {}
         #: Socket.IO connections: ``accepted`` (as controller or observer), ``observers``
         #: (accepted while another client controlled), ``closed``, ``handovers`` (an observer
-        #: became the controller), ``peak`` (most clients at once)
+        #: became the controller), ``peak`` (most clients at once), ``paced`` (new connection
+        #: requests that waited for a quiet moment between control steps)
         self._connections = dict.fromkeys(
-            ("accepted", "observers", "closed", "handovers", "peak"), 0
+            ("accepted", "observers", "closed", "handovers", "peak", "paced"), 0
         )
         self._closed_by: dict[str, int] = {}
         #: the open input sockets, by the Socket.IO sid they speak for
@@ -349,6 +355,17 @@ class WebServer:
     async def _api_guard(
         self, request: web.Request, handler: Callable[[web.Request], Awaitable[web.StreamResponse]]
     ) -> web.StreamResponse:
+        # A new connection (TLS is done by now; the WebSocket upgrade, the Engine.IO session
+        # and the connect handler are next) waits for a quiet moment between control steps,
+        # as the observers' fan-out does: in a storm these otherwise run right after an input
+        # woke the control thread, which then waits for the GIL. Frames on open connections
+        # never come through here.
+        path = request.path
+        new_connection = (
+            path.startswith(SOCKETIO_PATH) and "sid" not in request.query
+        ) or path == INPUT_SOCKET_PATH
+        if new_connection and await self._pace(CONNECT_PACE_NS):
+            self._connections["paced"] += 1
         if request.path.startswith("/api/"):
             origin = request.headers.get("Origin")
             if origin is not None and origin not in self._origins:
@@ -602,17 +619,21 @@ class WebServer:
     def _versions(self, slots: Mapping[str, LatestSlot[Any]]) -> tuple[int, ...]:
         return tuple(slots[side].get_versioned()[0] for side in SIDES)
 
-    async def _pace(self, need_ns: int = 200_000) -> None:
-        """Sleep until a control tick is neither running nor due within ``need_ns`` (at most
-        a few tries): this work holds the GIL, which the tick would wait for."""
+    async def _pace(self, need_ns: int = 200_000) -> bool:
+        """Sleep until a control tick or step is neither running, requested nor due within
+        ``need_ns`` (at most a few tries): this work holds the GIL, which the control thread
+        would wait for. True when it waited."""
         pacer = self.pacer
         if pacer is None:
-            return
+            return False
+        waited = False
         for _ in range(3):
             d = pacer.delay_ns(need_ns)
             if d <= 0:
-                return
+                break
+            waited = True
             await asyncio.sleep(d / 1e9)
+        return waited
 
     async def _latest_writer(self) -> None:
         period_s = 1.0 / self.cfg.latest_file_hz
@@ -661,6 +682,7 @@ class WebServer:
         raise socketio.exceptions.ConnectionRefusedError(message)
 
     async def _sio_connect(self, sid: str, environ: Mapping[str, Any], auth: Any = None) -> None:
+        await self._pace(SIO_CONNECT_PACE_NS)  # (see _api_guard)
         token = auth.get("token") if isinstance(auth, dict) else None
         # Missing and wrong tokens are counted apart but told the same.
         if not isinstance(token, str) or not token:
