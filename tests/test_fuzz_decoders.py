@@ -30,6 +30,7 @@ import copy
 import dataclasses
 import functools
 import hmac
+import itertools
 import json
 import math
 import socket
@@ -563,6 +564,51 @@ def test_the_compiled_decoder_agrees_with_the_reference_bit_for_bit(data: st.Dat
     if fast is not None:
         assert not isinstance(ref, ProtocolError), (ref, payload)
         assert _frame_bits(fast) == _frame_bits(ref)
+
+
+def test_the_compiled_controller_poses_match_the_reference_on_signed_zeros_and_norm_edges() -> None:
+    """The controller path converts poses in plain floats (typed._robot_row): every sign of
+    zero in every slot, quaternions at and just past the norm tolerance, and a few thousand
+    random ones give the reference's bits, or both refuse."""
+    from mirrorlimb.wire import typed
+    from mirrorlimb.wire.webxr import decode_payload_reference
+
+    rng = np.random.default_rng(7)
+    tol = schema.QUAT_NORM_TOLERANCE
+    positions: list[list[float]] = [list(p) for p in itertools.product((0.0, -0.0, 1.25), repeat=3)]
+    quats: list[list[float]] = [
+        [0.0, -0.0, 0.0, 1.0],
+        [-0.0, -0.0, -0.0, -1.0],
+        [-0.0, 1.0, 0.0, 0.0],
+    ]
+    for scale in (1.0 - tol, 1.0 + tol, 1.0 - 1.01 * tol, 1.0 + 1.01 * tol):
+        quats.append([0.0, 0.0, 0.0, scale])
+        quats.append([-0.5 * scale, 0.5 * scale, -0.5 * scale, 0.5 * scale])
+    for q in rng.normal(size=(3000, 4)):
+        quats.append(list(q / np.linalg.norm(q) * (1.0 + rng.uniform(-1.2 * tol, 1.2 * tol))))
+    agreed = refused = 0
+    for k, q in enumerate(quats):
+        p = positions[k % len(positions)]
+        q2 = quats[(k * 7 + 3) % len(quats)]
+        pose = {"position": p, "orientation": q}
+        ray = {"position": positions[(k + 5) % len(positions)], "orientation": q2}
+        handle = {
+            "id": "right", "handedness": "right", "profiles": [], "buttons": [],
+            "axes": [0.0, -0.0], "pose": pose, "targetRayPose": ray,
+        }  # fmt: skip
+        payload = json.dumps({"timestamp": k, "seq": k, "data": [handle]})
+        fast = typed.handle_frame(payload)
+        try:
+            ref: Any = decode_payload_reference(SOURCE_HANDLE, payload)
+        except ProtocolError:
+            ref = None
+        assert (fast is None) == (ref is None), payload
+        if fast is not None:
+            assert _frame_bits(fast) == _frame_bits(ref), payload
+            agreed += 1
+        else:
+            refused += 1
+    assert agreed > 2000 and refused > 100  # both sides of the tolerance were exercised
 
 
 # The inputs the fuzz found, as regular cases (each raised or got through before its fix).

@@ -6,7 +6,8 @@ structs whose field types and bounds are :mod:`mirrorlimb.wire.schema`'s checks 
 types, lengths, coordinates within ``MAX_COORD_M``, quaternion components within +-2, axes
 within -1..1, integer ranges), so a payload that reaches Python here needs only what a type
 cannot say: button values within 0..1, unique handedness, the joint names and their order,
-quaternion norms. Then one array per kind of number is converted to the robot frame at once.
+quaternion norms. Then the poses go to the robot frame: a controller frame's few poses in plain
+float arithmetic (:func:`_robot_row`), a hand's 26 joints as arrays, all at once.
 
 None means "not sure": anything the types refuse, any field the paper does not name (the
 reference parses and judges those too: a 400-digit integer, deep nesting), any non-ASCII
@@ -15,11 +16,12 @@ caller then runs the reference decoders (:func:`mirrorlimb.wire.schema.parse_jso
 ``decode_*_frame`` functions, :mod:`mirrorlimb.wire.frames`), which accept or raise the precise
 :class:`~mirrorlimb.errors.ProtocolError`. What this module accepts, they accept too, with the
 same numbers bit for bit (``tests/test_schema.py`` and ``tests/test_fuzz_decoders.py`` hold it
-to that); it is about 10x faster than they are on a real frame.
+to that); it is 5-10x faster than they are on a real frame.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Annotated, Literal
 
 import msgspec
@@ -100,8 +102,7 @@ _HANDLE_DECODER = msgspec.json.Decoder(_HandleFrame)
 _HAND_DECODER = msgspec.json.Decoder(_HandFrame)
 _OPENXR_NAMES = list(OPENXR_JOINT_NAMES)
 _WEBXR_NAMES = list(WEBXR_JOINT_NAMES)
-_R_T = frames.R_ROBOT_FROM_WEBXR.T
-_QV_T = frames._QV_ROBOT_FROM_WEBXR.T
+_sqrt = math.sqrt
 
 
 def _unit_quats(rows: list[tuple[float, float, float, float]]) -> np.ndarray | None:
@@ -118,17 +119,37 @@ def _unit_quats(rows: list[tuple[float, float, float, float]]) -> np.ndarray | N
     return q
 
 
-def _to_robot(
-    pos_rows: list[tuple[float, float, float]], quats: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Positions and quaternions, WebXR -> robot, all rows at once. Each output number is one
-    input number times +-1 plus exact zeros, whatever the order of the sum, so this is bit for
-    bit what :func:`frames.webxr_to_robot_pose` gives row by row."""
-    pos = np.array(pos_rows, dtype=np.float64) @ _R_T
-    quat = np.empty(quats.shape)
-    quat[:, :3] = quats[:, :3] @ _QV_T
-    quat[:, 3] = quats[:, 3]
-    return pos, quat
+def _robot_row(
+    p: tuple[float, float, float], q: tuple[float, float, float, float]
+) -> tuple[float, float, float, float, float, float, float] | None:
+    """One WebXR pose in the robot frame as 7 Python floats (position, quaternion xyzw), its
+    quaternion normalised; None if the norm is off. Bit for bit what the reference's arrays
+    give, in plain float arithmetic (on a few poses it costs a fraction of numpy's per-call
+    overhead, and after an idle wait a fraction of its cold-cache cost):
+
+    - the norm: ``np.vecdot`` of four numbers sums the squares in order, as ``x*x + y*y +
+      z*z + w*w`` does, and both square roots are IEEE's (``math.sqrt``, ``np.sqrt``);
+    - the division: IEEE either way;
+    - the frame change, robot (x, y, z) = WebXR (-z, -x, y): the reference multiplies by the
+      matrix, so each output is one product by -1 or +1 (exact) plus products by zero, summed
+      from numpy's +0.0; that is exactly ``-v + 0.0`` (which only turns -0.0 into +0.0). The
+      quaternion's vector part maps the same way (det +1), its scalar part is unchanged.
+
+    ``tests/test_fuzz_decoders.py`` and ``tests/test_schema.py`` hold it to the reference.
+    """
+    x, y, z, w = q
+    n = _sqrt(x * x + y * y + z * z + w * w)
+    if not abs(n - 1.0) <= QUAT_NORM_TOLERANCE:
+        return None
+    return (
+        -p[2] + 0.0,
+        -p[0] + 0.0,
+        p[1] + 0.0,
+        -(z / n) + 0.0,
+        -(x / n) + 0.0,
+        y / n + 0.0,
+        w / n,
+    )
 
 
 def _ascii_only(payload: str | bytes) -> bool:
@@ -151,37 +172,47 @@ def handle_frame(payload: str | bytes) -> HandleFrame | None:
     if not data:
         return HandleFrame(wire.timestamp, (), wire.seq)
     ascii_only = _ascii_only(payload)
-    pos_rows = []
-    quat_rows = []
+    rows = []
+    axes: list[float] = []
     for h in data:
         if not ascii_only and (not h.id.isascii() or not all(p.isascii() for p in h.profiles)):
             return None
         for b in h.buttons:
             if not 0.0 <= b.value <= 1.0:  # (also NaN and infinity)
                 return None
-        pos_rows.append(h.pose.position)
-        quat_rows.append(h.pose.orientation)
+        row = _robot_row(h.pose.position, h.pose.orientation)
+        if row is None:
+            return None
+        rows.append(row)
         ray = h.targetRayPose
         if ray is not None:
-            pos_rows.append(ray.position)
-            quat_rows.append(ray.orientation)
-    quats = _unit_quats(quat_rows)
-    if quats is None:
-        return None
-    pos, quat = _to_robot(pos_rows, quats)
+            row = _robot_row(ray.position, ray.orientation)
+            if row is None:
+                return None
+            rows.append(row)
+        axes.extend(h.axes)
+    # two arrays for the whole frame; every pose and axes vector is a view of one of them
+    poses = np.array(rows, dtype=np.float64)
+    all_axes = np.array(axes, dtype=np.float64)
     handles = []
-    k = 0
+    k = a = 0
     for h in data:
-        pose = Pose(pos[k], quat[k])
+        row_k = poses[k]
+        pose = Pose(row_k[:3], row_k[3:])
         k += 1
         ray_pose = None
         if h.targetRayPose is not None:
-            ray_pose = Pose(pos[k], quat[k])
+            row_k = poses[k]
+            ray_pose = Pose(row_k[:3], row_k[3:])
             k += 1
-        axes = np.array(h.axes, dtype=np.float64)
+        n_axes = len(h.axes)
         handles.append(
-            Handle(h.id, h.handedness, tuple(h.profiles), tuple(h.buttons), axes, pose, ray_pose)
-        )
+            Handle(
+                h.id, h.handedness, tuple(h.profiles), tuple(h.buttons),
+                all_axes[a : a + n_axes], pose, ray_pose,
+            )
+        )  # fmt: skip
+        a += n_axes
     return HandleFrame(wire.timestamp, tuple(handles), wire.seq)
 
 
