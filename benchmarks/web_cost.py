@@ -35,6 +35,11 @@ Per mode and run, two measurement windows (after a warm-up second):
   (The probe wakes 200 times a second, which costs CPU of its own: hence its own window.)
 - ``frames``, ``rate_hz``, ``dropped`` (by reason) and ``payload_bytes`` (mean wire payload);
   ``idle_cpu_percent``: the process's CPU before the client connects.
+- ``in_place_us`` (the handler's modes): one more window, the handler timed in place per frame
+  in thread CPU time: ``handle_payload_us`` (checks, raw sink, decode, hub), ``decode_us``
+  (its decode), ``decode_again_at_once_us`` (the same payload decoded again right after: the
+  same instructions with warm caches; the gap to ``decode_us`` is what arriving after the idle
+  wait between frames costs on this machine).
 
 ``profile`` (unless ``--no-profile``): one more window with cProfile (timing the thread's CPU
 time, so idle waits and preemption do not count) on the event-loop thread; the functions' own
@@ -337,6 +342,63 @@ async def _window(
     }
 
 
+def _us(values: list[int]) -> dict[str, float]:
+    v = sorted(values)
+    if not v:
+        return {}
+    return {
+        "p50": round(v[len(v) // 2] / 1e3, 1),
+        "p90": round(v[int(0.9 * (len(v) - 1))] / 1e3, 1),
+        "n": len(v),
+    }
+
+
+async def _breakdown_window(srv: Server, seconds: float) -> dict[str, Any]:
+    """Where the daemon's handler spends a frame, timed in place (thread CPU time): the whole
+    ``handle_payload`` (checks, raw sink, decode, hub), its ``decode_payload`` call, and the
+    same payload decoded once more right after (the decoder with its caches warm). The gap
+    between the last two is what arriving after ~11 ms of idle costs the same instructions on
+    this machine. (The extra decode costs CPU: hence a window of its own.)"""
+    import mirrorlimb.transport.web as web_mod
+
+    handler = srv.web.handle_payload
+    decode = web_mod.decode_payload
+    clock = time.thread_time_ns
+    total_ns: list[int] = []
+    decode_ns: list[int] = []
+    again_ns: list[int] = []
+
+    def timed_decode(source: str, payload: Any, max_bytes: int) -> Any:
+        t = clock()
+        try:
+            return decode(source, payload, max_bytes)
+        finally:
+            decode_ns.append(clock() - t)
+
+    def timed_handler(sid: str, event: str, data: Any, now_ns: int) -> bool:
+        t = clock()
+        ok = handler(sid, event, data, now_ns)
+        total_ns.append(clock() - t)
+        if ok and isinstance(data, str):
+            t = clock()
+            decode(web_mod.EVENTS[event][0], data, 1 << 20)
+            again_ns.append(clock() - t)
+        return ok
+
+    web_mod.decode_payload = timed_decode  # type: ignore[assignment]
+    srv.web.handle_payload = timed_handler  # type: ignore[method-assign]
+    try:
+        await asyncio.sleep(seconds)
+    finally:
+        web_mod.decode_payload = decode
+        del srv.web.handle_payload  # the bound method again
+    return {
+        "handle_payload_us": _us(total_ns),
+        "decode_us": _us(decode_ns),
+        "decode_again_at_once_us": _us(again_ns),
+    }
+
+
 async def _idle_cpu_percent(seconds: float = 2.0) -> float:
     """Process CPU (% of a core) with no client: the server's own background work."""
     w0, p0 = time.perf_counter(), time.process_time()
@@ -369,7 +431,7 @@ async def run_mode(
 
         srv.web.sio.on(EVENT_HANDLE, count_only)
         srv.web.handle_payload = count_only_payload  # type: ignore[method-assign]
-    client_s = seconds * (3 if profile else 2) + warmup_s + 10.0
+    client_s = seconds * (2 + (not floor) + profile) + warmup_s + 10.0
     client = subprocess.Popen(
         [sys.executable, __file__, "--client", str(srv.web.port), str(srv.cert.path),
          str(client_s), "1" if compress else "0", channel],
@@ -383,6 +445,8 @@ async def run_mode(
         await asyncio.sleep(warmup_s)
         out = await _window(srv, seconds, profile=False)
         out.update(await _window(srv, seconds, profile=False, probe=True))
+        if not floor:
+            out["in_place_us"] = await _breakdown_window(srv, seconds)
         if profile:
             out["profile"] = await _window(srv, seconds, profile=True)
         out["dropped"] = srv.dropped()
