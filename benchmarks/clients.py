@@ -1,7 +1,7 @@
 """Many clients and a connection storm: does the controller's stream keep its rate and latency?
 
     python benchmarks/clients.py [--quick] [--robot g1_dex] [--observers 50] [--storm-hz 200]
-                                 [--storms 2]
+                                 [--storms 2] [--no-connect-limit]
     (prints one JSON object; --quick: 3 s windows, ~50 s in all; full: 15 s windows, ~100 s)
 
 The real :class:`mirrorlimb.daemon.Daemon` runs in this process on 127.0.0.1 (HTTPS +
@@ -47,7 +47,9 @@ step, and the most observers one turn wrote to.
 
 ``refusals``: ``web.rejected`` (by reason) and ``web.connections`` as ``GET /api/status``
 reports them, before and after the storm; ``storm``: attempts launched, answered (accepted or
-refused) and failed, answers per second achieved, connect latency; ``tables_after``: the
+refused by the Socket.IO connect handler, or ``rate_limited``: HTTP 429 before any session,
+over ``server.connect_rate_hz`` / ``connect_rate_total_hz``) and failed, answers per second
+achieved, connect latency (of the Socket.IO answers; the 429s' apart); ``tables_after``: the
 daemon's per-connection tables once everyone has left (clients, Engine.IO sessions, scene
 subscribers: back to the controller's own).
 """
@@ -198,6 +200,9 @@ async def _attempt(session: Any, url: str, auth: dict[str, str] | None) -> tuple
                     return "accepted", dt
                 if msg.data.startswith("44"):
                     return "refused", time.perf_counter() - t0
+    except aiohttp.WSServerHandshakeError as exc:
+        # 429: over the new-connection rate (server.connect_rate_hz), refused before a session
+        return ("rate_limited" if exc.status == 429 else "error"), time.perf_counter() - t0
     except (TimeoutError, aiohttp.ClientError, OSError):
         return "error", time.perf_counter() - t0
 
@@ -233,7 +238,7 @@ async def _storm(port: int, cafile: str, rate_hz: float, duration_s: float) -> N
         kind = "no_token" if a is None else ("good_token" if a["token"] == TOKEN else "bad_token")
         by_kind.setdefault(kind, {}).setdefault(outcome, 0)
         by_kind[kind][outcome] += 1
-    answered = [dt for o, dt in results if o in ("accepted", "refused")]
+    answered = [dt for o, dt in results if o in ("accepted", "refused", "rate_limited")]
     print(
         json.dumps(
             {
@@ -246,7 +251,13 @@ async def _storm(port: int, cafile: str, rate_hz: float, duration_s: float) -> N
                 "answered_per_s": round(len(answered) / total_s, 1),
                 "all_done_in_s": round(total_s, 3),
                 "by_kind": by_kind,
-                "connect_latency_ms": pipeline._ms(np.asarray(answered) * 1e9),
+                # the Socket.IO answers (accepted or refused) and the 429s, apart
+                "connect_latency_ms": pipeline._ms(
+                    np.asarray([dt for o, dt in results if o in ("accepted", "refused")]) * 1e9
+                ),
+                "rate_limited_latency_ms": pipeline._ms(
+                    np.asarray([dt for o, dt in results if o == "rate_limited"]) * 1e9
+                ),
                 "process_cpu_s": round(time.process_time(), 2),
             }
         ),
@@ -384,7 +395,13 @@ def _deltas(windows: dict[str, Any]) -> tuple[dict[str, Any], dict[str, bool]]:
 
 
 async def run(
-    robot_name: str, window_s: float, n_observers: int, storm_hz: float, storms: int, tmp: Path
+    robot_name: str,
+    window_s: float,
+    n_observers: int,
+    storm_hz: float,
+    storms: int,
+    tmp: Path,
+    connect_limit: bool = True,
 ) -> dict[str, Any]:
     from mirrorlimb import config
     from mirrorlimb.daemon import Daemon
@@ -402,6 +419,11 @@ async def run(
                 "teleop.mode_left": "handle",
                 "teleop.mode_right": "handle",
                 "record.camera_rate_hz": 0.0,
+                **(
+                    {}
+                    if connect_limit
+                    else {"server.connect_rate_hz": 0.0, "server.connect_rate_total_hz": 0.0}
+                ),
             },
         )
     )
@@ -512,7 +534,10 @@ async def main_async(args: argparse.Namespace) -> dict[str, Any]:
     os.environ.setdefault("MIRRORLIMB_DATA_DIR", str(tmp / "data"))  # its own certificate
     load0 = os.getloadavg()[0]
     try:
-        result = await run(args.robot, window_s, args.observers, args.storm_hz, args.storms, tmp)
+        result = await run(
+            args.robot, window_s, args.observers, args.storm_hz, args.storms, tmp,
+            connect_limit=not args.no_connect_limit,
+        )  # fmt: skip
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return {
@@ -523,6 +548,7 @@ async def main_async(args: argparse.Namespace) -> dict[str, Any]:
         "observers_asked": args.observers,
         "storm_hz_asked": args.storm_hz,
         "storm_s": STORM_S,
+        "connect_limit": not args.no_connect_limit,
         "machine": {
             "cpus": os.cpu_count(),
             "python": platform.python_version(),
@@ -562,6 +588,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--storms", type=int, default=2, help="storms one after the other (RSS after each)"
     )
+    ap.add_argument(
+        "--no-connect-limit", action="store_true",
+        help="the daemon without its new-connection rate limits (server.connect_rate_hz, "
+        "connect_rate_total_hz = 0), to compare",
+    )  # fmt: skip
     ap.add_argument(
         "--load-nice", type=int, default=10,
         help="nice value of the observer and storm processes (0: as this one)",

@@ -49,8 +49,8 @@ both wrapped):
 - ``cpu_percent``: process CPU time / wall (100 = one core), the control thread's and the
   event loop thread's, and every thread's by name (``/proc``, 10 ms resolution; ``asyncio``
   is the default executor, where the web server writes its latest-frame files).
-- ``gc_pauses``: Python garbage-collector runs by generation and the longest (all threads
-  stop while one collects).
+- ``gc_pauses``: Python garbage-collector runs by generation, the longest and the sum (all
+  threads stop while one collects), and ``threads``: which thread's allocation started them.
 
 ``offline_reference_hand``: the hand phase's work ticked back to back in this process with no
 daemon (same packets, simulated time): the code's own cost on this machine at this moment, to
@@ -375,19 +375,28 @@ class GcWatch:
 
     def __init__(self) -> None:
         self.pauses_ns: dict[int, list[int]] = {0: [], 1: [], 2: []}
+        self.threads: dict[str, int] = {}
         self._t0 = 0
 
     def __call__(self, phase: str, info: dict[str, int]) -> None:
         if phase == "start":
             self._t0 = time.perf_counter_ns()
+            name = threading.current_thread().name
+            self.threads[name] = self.threads.get(name, 0) + 1
         else:
             self.pauses_ns[info["generation"]].append(time.perf_counter_ns() - self._t0)
 
     def summary(self) -> dict[str, Any]:
-        return {
-            f"gen{g}": {"n": len(v), "max_ms": round(max(v) / 1e6, 3) if v else 0.0}
+        out: dict[str, Any] = {
+            f"gen{g}": {
+                "n": len(v),
+                "max_ms": round(max(v) / 1e6, 3) if v else 0.0,
+                "total_ms": round(sum(v) / 1e6, 3),
+            }
             for g, v in self.pauses_ns.items()
         }
+        out["threads"] = dict(self.threads)  # which thread's allocation started each
+        return out
 
 
 async def _window(d: Any, probe: Probe, duration_s: float) -> dict[str, Any]:

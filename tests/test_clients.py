@@ -176,7 +176,9 @@ async def _observer_visit(
 async def test_connections_coming_and_going_leave_no_state_and_keep_the_controller(
     panda: Robot, tmp_path: Path
 ) -> None:
-    d = await _daemon(panda, tmp_path)
+    # 120 visits in a few seconds from one address: past the new-connection rate limit
+    # (test_web tests it), which this test is not about
+    d = await _daemon(panda, tmp_path, **{"server.connect_rate_hz": 0.0})
     web = _web(d)
     port = web.port
     try:

@@ -25,6 +25,7 @@ from mirrorlimb.transport import local_daemon, tls
 from mirrorlimb.transport.web import WebServer
 from mirrorlimb.wire.hand_topology import OPENXR_JOINT_NAMES
 from mirrorlimb.wire.schema import WEBXR_JOINT_NAMES
+from mirrorlimb.wire.webxr import STREAM_HANDLE
 
 TOKEN = "test-token-0123456789"
 IDENTITY = [0.0, 0.0, 0.0, 1.0]
@@ -619,3 +620,69 @@ async def test_new_connections_wait_for_a_quiet_moment_between_control_steps(
     await busy.connect(server.port)
     await wait_until(lambda: busy.roles == ["observer"])
     assert server.web_snapshot(0)["connections"]["paced"] == 1
+
+
+async def test_new_connections_over_the_rate_get_429_before_any_session(
+    make_server: MakeServer, clients: Callable[[], Client], client_ssl: ssl.SSLContext
+) -> None:
+    """``connect_rate_hz`` 2 (a burst of 6) from one address: the controller and five more
+    sessions open, the next is refused with 429 before a WebSocket exists (no Engine.IO
+    session), counted; the controller's open connection keeps working; after half a second
+    one more may open."""
+    hub = InputHub()
+    server = await make_server(hub, connect_rate_hz=2.0, connect_rate_total_hz=0.0)
+    ctl = clients()
+    await ctl.connect(server.port)
+    await wait_until(lambda: ctl.roles == ["controller"])
+    url = f"wss://127.0.0.1:{server.port}/socket.io/?EIO=4&transport=websocket"
+    opened: list[aiohttp.ClientWebSocketResponse] = []
+    async with aiohttp.ClientSession(connector=aiohttp.TCPConnector(ssl=client_ssl)) as s:
+        try:
+            for _ in range(5):
+                opened.append(await s.ws_connect(url))
+            sessions = server.web_snapshot(0)["connections"]["engineio_sessions"]
+            with pytest.raises(aiohttp.WSServerHandshakeError) as refused:
+                await s.ws_connect(url)
+            assert refused.value.status == 429
+            assert refused.value.headers is not None
+            assert refused.value.headers.get("Retry-After") == "1"
+            snap = server.web_snapshot(0)
+            assert snap["rejected"] == {"connect_rate_limited": 1}
+            assert snap["connections"]["engineio_sessions"] == sessions  # none made for it
+            assert snap["connections"]["rate_limit"]["addresses"] == 1
+            # the input socket is a new connection too
+            async with s.get(
+                f"https://127.0.0.1:{server.port}/ws/input?token={TOKEN}&sid={ctl.sio.get_sid()}"
+            ) as r:
+                assert r.status == 429
+            assert server.web_snapshot(0)["rejected"] == {"connect_rate_limited": 2}
+            await ctl.sio.emit("controller-data", handle_frame(1))
+            await wait_until(lambda: hub.stats[STREAM_HANDLE].frames == 1)
+            await asyncio.sleep(0.6)  # one token back
+            opened.append(await s.ws_connect(url))
+        finally:
+            for ws in opened:
+                await ws.close()
+    assert server.web_snapshot(0)["rejected"] == {"connect_rate_limited": 2}
+
+
+def test_connection_limit_buckets_per_address_and_in_all() -> None:
+    from mirrorlimb.transport.web import CONNECT_TABLE_MAX, _ConnectLimit
+
+    s = 10**9
+    lim = _ConnectLimit(rate_hz=1.0, total_hz=2.0, now_ns=0)  # bursts of 3 and 6
+    assert [lim.admit("a", 0) for _ in range(4)] == [None, None, None, "address"]
+    assert [lim.admit("b", 0) for _ in range(3)] == [None, None, None]
+    assert lim.admit("c", 0) == "total"  # six in all
+    assert lim.admit("c", 0) == "total"
+    assert lim.by_address["c"].tokens == 3.0  # a refusal took no token
+    assert lim.admit("c", s // 2) is None  # the total's bucket refills at 2 a second
+    assert lim.admit("a", s // 2) == "address"  # a's at 1 a second: not yet
+    assert lim.admit("a", s) is None
+    off = _ConnectLimit(rate_hz=0.0, total_hz=0.0, now_ns=0)
+    assert all(off.admit("x", 0) is None for _ in range(1000)) and not off.by_address
+    many = _ConnectLimit(rate_hz=1.0, total_hz=0.0, now_ns=0)
+    for k in range(CONNECT_TABLE_MAX + 10):
+        many.admit(f"10.0.{k // 256}.{k % 256}", 0)
+    assert len(many.by_address) == CONNECT_TABLE_MAX  # the longest unused went first
+    assert "10.0.0.0" not in many.by_address and "10.0.0.10" in many.by_address

@@ -68,6 +68,20 @@ class ServerConfig:
     max_clients: int = _f(
         64, lo=1, hi=4096, doc="Socket.IO connections at once; more are refused (too_many_clients)"
     )
+    connect_rate_hz: float = _f(
+        20.0,
+        lo=0.0,
+        hi=100000.0,
+        doc="new connections (Socket.IO sessions, input sockets) a second from one address, "
+        "after a burst of 3 s' worth; more get HTTP 429 (connect_rate_limited) before any "
+        "session is made; 0 = no limit",
+    )
+    connect_rate_total_hz: float = _f(
+        60.0,
+        lo=0.0,
+        hi=100000.0,
+        doc="the same over all addresses together (a storm from many); 0 = no limit",
+    )
     input_socket: bool = _f(
         True,
         doc="also take the page's input frames over a plain WebSocket (/ws/input: a third "

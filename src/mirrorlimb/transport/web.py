@@ -24,9 +24,14 @@ Every Socket.IO connection and API call but ``POST /api/pair`` carries the daemo
 (``auth={"token": T}``; ``Authorization: Bearer T`` or ``?token=T``), compared in constant
 time. Browser origins other than the server's own
 (``https://<certificate name or address>:<port>``) are refused, and so is a connection beyond
-``max_clients``. Each refusal is counted by reason (``web.rejected`` in ``/api/status``:
-``sio_no_token``, ``sio_bad_token``, ``sio_bad_origin``, ``sio_too_many_clients``, ``ws_*``,
-``api_*``, ``pair_*``) and logged at most once per 5 s per reason; accepted connections are
+``max_clients``. New connections (a Socket.IO session's first request, an input socket) are
+held to ``connect_rate_hz`` per remote address and ``connect_rate_total_hz`` in all (token
+buckets 3 s deep): one over either gets HTTP 429 with ``Retry-After: 1`` before any WebSocket
+or session exists (``connect_rate_limited``); clients retry (socket.io-client's reconnection,
+the page's input socket every 2 s), and open connections are never limited. Each refusal is
+counted by reason (``web.rejected`` in ``/api/status``: ``sio_no_token``, ``sio_bad_token``,
+``sio_bad_origin``, ``sio_too_many_clients``, ``connect_rate_limited``, ``ws_*``, ``api_*``,
+``pair_*``) and logged at most once per 5 s per reason; accepted connections are
 counted in ``web.connections``. Per-connection state lives in ``_clients`` only and leaves with the
 client (``disconnect_hooks`` let the scene and feedback channels drop theirs).
 
@@ -120,6 +125,10 @@ ENGINEIO_OVERHEAD_BYTES = 1024
 SOCKETIO_PATH = "/socket.io/"
 CONNECT_PACE_NS = 1_000_000
 SIO_CONNECT_PACE_NS = 300_000
+#: New-connection rate limits (``connect_rate_hz``, ``connect_rate_total_hz``): bucket depth in
+#: seconds of the rate, and how many addresses' buckets are kept (the longest unused go first).
+CONNECT_BURST_S = 3.0
+CONNECT_TABLE_MAX = 4096
 #: The input socket's route, and what separates a message's event name from its payload.
 INPUT_SOCKET_PATH = "/ws/input"
 INPUT_SOCKET_SEP = "\n"
@@ -137,6 +146,48 @@ ResetFn = Callable[[int | None], Mapping[str, Any]]
 class _Bucket:
     tokens: float
     last_ns: int
+
+
+class _ConnectLimit:
+    """Token buckets for new connections: one per remote address and one for all of them
+    (``rate_hz`` 0: that one off). A refusal takes no token from either."""
+
+    def __init__(self, rate_hz: float, total_hz: float, now_ns: int) -> None:
+        self.rate_hz = rate_hz
+        self.total_hz = total_hz
+        self.burst = max(1.0, rate_hz * CONNECT_BURST_S)
+        self.total_burst = max(1.0, total_hz * CONNECT_BURST_S)
+        self.total = _Bucket(self.total_burst, now_ns)
+        self.by_address: dict[str, _Bucket] = {}
+
+    @staticmethod
+    def _refill(b: _Bucket, rate: float, burst: float, now_ns: int) -> None:
+        b.tokens = min(burst, b.tokens + (now_ns - b.last_ns) * rate / NS_PER_S)
+        b.last_ns = now_ns
+
+    def admit(self, address: str, now_ns: int) -> str | None:
+        """None when a new connection from ``address`` may go on (its tokens taken), else
+        which limit refused it: ``"address"`` or ``"total"``."""
+        b = None
+        if self.rate_hz > 0:
+            table = self.by_address
+            b = table.pop(address, None)  # re-inserted last: the table is oldest-used first
+            if b is None:
+                b = _Bucket(self.burst, now_ns)
+                while len(table) >= CONNECT_TABLE_MAX:
+                    del table[next(iter(table))]
+            table[address] = b
+            self._refill(b, self.rate_hz, self.burst, now_ns)
+            if b.tokens < 1.0:
+                return "address"
+        if self.total_hz > 0:
+            self._refill(self.total, self.total_hz, self.total_burst, now_ns)
+            if self.total.tokens < 1.0:
+                return "total"
+            self.total.tokens -= 1.0
+        if b is not None:
+            b.tokens -= 1.0
+        return None
 
 
 class _Client:
@@ -226,6 +277,9 @@ class WebServer:
             ("accepted", "observers", "closed", "handovers", "peak", "paced"), 0
         )
         self._closed_by: dict[str, int] = {}
+        self._connect_limit = _ConnectLimit(
+            cfg.connect_rate_hz, cfg.connect_rate_total_hz, clock_ns()
+        )
         #: the open input sockets, by the Socket.IO sid they speak for
         self._input_sockets: dict[str, web.WebSocketResponse] = {}
         #: input-socket counters: ``opened``, ``closed``, ``replaced``, ``messages`` and drops
@@ -356,7 +410,8 @@ class WebServer:
         self, request: web.Request, handler: Callable[[web.Request], Awaitable[web.StreamResponse]]
     ) -> web.StreamResponse:
         # A new connection (TLS is done by now; the WebSocket upgrade, the Engine.IO session
-        # and the connect handler are next) waits for a quiet moment between control steps,
+        # and the connect handler are next) is held to the connection rate limits, then waits
+        # for a quiet moment between control steps,
         # as the observers' fan-out does: in a storm these otherwise run right after an input
         # woke the control thread, which then waits for the GIL. Frames on open connections
         # never come through here.
@@ -364,8 +419,15 @@ class WebServer:
         new_connection = (
             path.startswith(SOCKETIO_PATH) and "sid" not in request.query
         ) or path == INPUT_SOCKET_PATH
-        if new_connection and await self._pace(CONNECT_PACE_NS):
-            self._connections["paced"] += 1
+        if new_connection:
+            # Over the rate: refused here, before a WebSocket, an Engine.IO session or a
+            # Socket.IO handshake exists (each leaves garbage the collector must trace, and
+            # its pauses stop the control thread too). Open connections are never limited.
+            refused = self._connect_limit.admit(request.remote or "?", self._clock_ns())
+            if refused is not None:
+                return self._refuse_connect(request, refused)
+            if await self._pace(CONNECT_PACE_NS):
+                self._connections["paced"] += 1
         if request.path.startswith("/api/"):
             origin = request.headers.get("Origin")
             if origin is not None and origin not in self._origins:
@@ -382,6 +444,23 @@ class WebServer:
         if request.path.startswith("/api/"):
             response.headers.setdefault("Cache-Control", "no-store")
         return response
+
+    def _refuse_connect(self, request: web.Request, limit: str) -> web.Response:
+        self._reject("connect_rate_limited")
+        lim = self._connect_limit
+        rate = lim.rate_hz if limit == "address" else lim.total_hz
+        self._rlog.warning(
+            "connect_rate_limited", self._clock_ns(),
+            "new connection from %s refused: more than %.0f a second %s (server.%s)",
+            request.remote or "?", rate,
+            "from one address" if limit == "address" else "in all",
+            "connect_rate_hz" if limit == "address" else "connect_rate_total_hz",
+        )  # fmt: skip
+        return web.json_response(
+            {"error": "too many new connections; try again shortly"},
+            status=429,
+            headers={"Retry-After": "1"},
+        )
 
     # ------------------------------------------------------------------ routes
 
@@ -430,6 +509,11 @@ class WebServer:
                 # Engine.IO sessions, Socket.IO-connected or not (a refused client's lasts
                 # until it closes it or misses a ping)
                 "engineio_sessions": len(self.sio.eio.sockets),
+                "rate_limit": {
+                    "per_address_hz": self._connect_limit.rate_hz,
+                    "total_hz": self._connect_limit.total_hz,
+                    "addresses": len(self._connect_limit.by_address),
+                },
             },
             "input_sockets": {
                 "enabled": self.cfg.input_socket,
