@@ -96,6 +96,10 @@ async def test_engaged_controller_moves_wrist_then_release_holds(daemon: Daemon)
     rs = status["robot_state"]
     assert set(rs["wrists"]) == {"left", "right"} and len(rs["joints"]) == 28
     assert 0.0 <= rs["hands"]["right"]["closure"] <= 1.0
+    # the collector is watched from start on; the models' objects were frozen out of its reach
+    gcs = status["gc"]
+    assert len(gcs["collections"]) == len(gcs["longest_ms"]) == 3 and gcs["frozen"] > 10_000
+    assert all(t >= m >= 0.0 for t, m in zip(gcs["total_ms"], gcs["longest_ms"], strict=True))
 
 
 async def test_stale_stream_holds(daemon: Daemon) -> None:

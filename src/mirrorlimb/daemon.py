@@ -48,6 +48,7 @@ from mirrorlimb.control.pipeline import STAGES, Pipeline, TickInfo
 from mirrorlimb.control.teleop import Event
 from mirrorlimb.episodes.writer import Recorder
 from mirrorlimb.errors import ConfigError, MirrorlimbError, StateError
+from mirrorlimb.gcwatch import GcWatch
 from mirrorlimb.inputs.hub import InputHub
 from mirrorlimb.logs import RateLimitedLog
 from mirrorlimb.robots import Robot, load_robot
@@ -323,6 +324,7 @@ class Daemon:
         self.viewer = viewer
         self.record_on_start = record_on_start
         self.out = out if out is not None else sys.stdout
+        self.gc_watch = GcWatch()
         self.token = cfg.server.token or secrets.token_urlsafe(18)
         self.robot = robot if robot is not None else load_robot(cfg.robot, cfg.sim)
         self.hub = InputHub()
@@ -452,6 +454,7 @@ class Daemon:
             await asyncio.to_thread(self.cameras.start)
         gc.collect()
         gc.freeze()
+        self.gc_watch.install()  # what collections are left from here on: /api/status gc
         self.control.start()
         if self.record_on_start:
             self._record_action("start")  # on the event loop: see _api_record
@@ -608,6 +611,7 @@ class Daemon:
         self._close_viewer()
         self.pipeline.sim.close()
         self._restore_cpus()
+        self.gc_watch.uninstall()
 
     def _restore_cpus(self) -> None:
         """Give this (the caller's) thread back the CPUs it had before start, and the process
@@ -894,6 +898,7 @@ class Daemon:
             "robot_state": self._robot_state,
             "scene": self.scene.snapshot() if self.scene is not None else None,
             "feedback": self.feedback.snapshot() if self.feedback is not None else None,
+            "gc": self.gc_watch.snapshot(now),
         }
 
     # -- viewer ---------------------------------------------------------------------------------
