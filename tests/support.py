@@ -8,9 +8,11 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import gc
 import os
 import shutil
-from collections.abc import Iterator
+import tracemalloc
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import IO, Any
 
@@ -28,6 +30,31 @@ def require(condition: bool, why: str) -> None:
     if REQUIRE_ALL:
         pytest.fail(f"required in CI: {why}")
     pytest.skip(why)
+
+
+def kept_bytes(run: Callable[[], object], under: str | os.PathLike[str] | None = None) -> int:
+    """Bytes that ``run()`` allocated and that are still held by live objects afterwards.
+
+    A full collection before each snapshot frees cyclic garbage and empties the interpreter's
+    free lists (floats, tuples, frames), whose sizes otherwise swing by kilobytes from run to
+    run. With ``under``, only allocations made in files below that folder count.
+    """
+    tracemalloc.start()
+    try:
+        gc.collect()
+        before = tracemalloc.take_snapshot()
+        run()
+        gc.collect()
+        after = tracemalloc.take_snapshot()
+    finally:
+        tracemalloc.stop()
+    root = None if under is None else str(Path(under).resolve())
+    return sum(
+        s.size_diff
+        for s in after.compare_to(before, "filename")
+        if s.size_diff > 0
+        and (root is None or str(Path(s.traceback[0].filename).resolve()).startswith(root))
+    )
 
 
 def require_executable(name: str) -> str:

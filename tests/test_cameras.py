@@ -6,7 +6,6 @@ from __future__ import annotations
 import os
 import sys
 import threading
-import tracemalloc
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -24,7 +23,7 @@ from mirrorlimb.robots import Robot, load_robot
 from mirrorlimb.sim.cameras import CAMERA_THREAD_NICE, CameraRig, default_renderer
 from mirrorlimb.sim.mjcf import build_mjmodel
 from mirrorlimb.sim.simulation import Sim
-from support import require
+from support import kept_bytes, require
 
 TICK_NS = 10_000_000  # the control loop's 100 Hz
 
@@ -223,16 +222,10 @@ def test_offers_between_frames_allocate_nothing(sim: Sim, egl: bool) -> None:
         assert sink.entered.wait(30.0)
         for k in range(1, 100):
             rig.offer(k * TICK_NS, sim.data)
-        tracemalloc.start()
-        before = tracemalloc.take_snapshot()
-        for k in range(100, 1100):
-            rig.offer(k * TICK_NS, sim.data)
-        after = tracemalloc.take_snapshot()
-        tracemalloc.stop()
+        growth = kept_bytes(lambda: [rig.offer(k * TICK_NS, sim.data) for k in range(100, 1100)])
     finally:
         sink.release.set()
         rig.close()
-    growth = sum(d.size_diff for d in after.compare_to(before, "filename"))
     assert growth < 2048, growth
     assert rig.stats()["slots"] == 165  # 0 .. 10.99 s at 15 Hz: every slot counted
 

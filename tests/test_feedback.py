@@ -8,7 +8,6 @@ import asyncio
 import io
 import ssl
 import struct
-import tracemalloc
 from collections.abc import AsyncIterator, Callable
 from pathlib import Path
 from typing import Any
@@ -26,7 +25,7 @@ from mirrorlimb.robots import Robot, load_robot
 from mirrorlimb.sim.contacts import HandContacts
 from mirrorlimb.sim.simulation import Sim
 from mirrorlimb.wire import scene_targets as st
-from support import loopback_overrides
+from support import kept_bytes, loopback_overrides
 
 TOKEN = "feedback-test-token-01"
 MS = 1_000_000
@@ -109,17 +108,17 @@ def test_arm_targets_snapshot_keeps_the_last_target_and_allocates_nothing() -> N
     assert flags.tolist() == [st.FLAG_REACHED, st.FLAG_TARGET | st.FLAG_ENGAGED]
     np.testing.assert_array_equal(pos[1], p)
     np.testing.assert_array_equal(quat[0], [0, 0, 0, 1])  # no target: the old pose stays
-    tracemalloc.start()
     for _ in range(100):
         t.publish(1, True, True, False, p, q)
         t.commit()
-    base = tracemalloc.take_snapshot()
-    for _ in range(1000):
-        t.publish(1, True, True, False, p, q)
-        t.commit()
-    grown = sum(s.size_diff for s in tracemalloc.take_snapshot().compare_to(base, "filename"))
-    tracemalloc.stop()
-    assert grown < 4096
+
+    def publish_more() -> None:
+        for _ in range(1000):
+            t.publish(1, True, True, False, p, q)
+            t.commit()
+
+    grown = kept_bytes(publish_more)
+    assert grown < 4096, grown
 
 
 # -- haptic limiting and edges --------------------------------------------------------------
@@ -327,15 +326,15 @@ def test_feedback_after_tick_allocates_nothing(panda: Robot, tmp_path: Path) -> 
         for _ in range(200):
             t_ns += p.period_ns
             d._feedback_after_tick(p.tick(t_ns))
-        tracemalloc.start()
-        base = tracemalloc.take_snapshot()
         info = p.info
-        for _ in range(1000):
-            info.index += 1
-            d._feedback_after_tick(info)
-        grown = sum(s.size_diff for s in tracemalloc.take_snapshot().compare_to(base, "filename"))
-        tracemalloc.stop()
-        assert grown < 4096
+
+        def feed_more() -> None:
+            for _ in range(1000):
+                info.index += 1
+                d._feedback_after_tick(info)
+
+        grown = kept_bytes(feed_more)
+        assert grown < 4096, grown
         assert d.arm_targets.seq == 1200
     finally:
         d.recorder.close()

@@ -11,13 +11,14 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import tracemalloc
 from collections.abc import Sequence
+from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
 import pytest
 
+import mirrorlimb
 from mirrorlimb import config
 from mirrorlimb.config import GateConfig
 from mirrorlimb.control.gate import (
@@ -31,6 +32,7 @@ from mirrorlimb.control.gate import (
 )
 from mirrorlimb.errors import ConfigError
 from mirrorlimb.geometry import rotvec_from_xyzw, xyzw_from_rotvec
+from support import kept_bytes
 
 DT_NS = 11_111_111  # 90 Hz input
 RATE_HZ_IN = 1e9 / DT_NS
@@ -426,19 +428,10 @@ def test_hot_path_does_not_grow_memory() -> None:
     n = 2000
     jitter = tremor(n)
     samples = samples_from(HOME + jitter + np.outer(np.arange(n) * 1e-4, [1, 0, 0]))
-    drive(gate, ik, samples[:500])
-    tracemalloc.start()
-    try:
-        drive(gate, ik, samples[500:1000])
-        snap1 = tracemalloc.take_snapshot()
-        drive(gate, ik, samples[1000:2000])
-        snap2 = tracemalloc.take_snapshot()
-    finally:
-        tracemalloc.stop()
-    growth = sum(
-        s.size_diff for s in snap2.compare_to(snap1, "filename") if "mirrorlimb" in str(s.traceback)
-    )
-    assert growth < 4096
+    drive(gate, ik, samples[:1000])
+    package = Path(mirrorlimb.__file__).parent  # what the test itself keeps does not count
+    growth = kept_bytes(lambda: drive(gate, ik, samples[1000:2000]), package)
+    assert growth < 4096, growth
 
 
 # ---------------------------------------------------------------------------------------------

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import math
 import sys
-import tracemalloc
 from dataclasses import replace
 from pathlib import Path
 
@@ -19,6 +18,7 @@ from mirrorlimb.errors import RobotError
 from mirrorlimb.geometry import multiply_xyzw, xyzw_from_matrix, xyzw_from_rotvec
 from mirrorlimb.robots import load_robot
 from mirrorlimb.robots.spec import ArmSpec
+from support import kept_bytes
 
 
 class Robot:
@@ -384,14 +384,14 @@ def test_solve_does_not_grow_memory(robot: Robot) -> None:
     q = robot.q_home.copy()
     for t in targets[:200]:
         q = ik.solve(q, t).q_rad
-    tracemalloc.start()
-    before = tracemalloc.take_snapshot()
-    for t in targets[200:]:
-        q = ik.solve(q, t).q_rad
-    after = tracemalloc.take_snapshot()
-    tracemalloc.stop()
-    growth = sum(s.size_diff for s in after.compare_to(before, "filename"))
-    assert growth < 20_000
+
+    def walk_on() -> None:
+        q_k = q
+        for t in targets[200:]:
+            q_k = ik.solve(q_k, t).q_rad
+
+    growth = kept_bytes(walk_on)
+    assert growth < 20_000, growth
 
 
 # ------------------------------------------------------------------------------ CasADi FK

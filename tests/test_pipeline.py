@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import gc
-import tracemalloc
-
 import numpy as np
 
 from mirrorlimb import config
@@ -12,6 +9,7 @@ from mirrorlimb.control.pipeline import Pipeline
 from mirrorlimb.inputs.hub import InputHub, Sample
 from mirrorlimb.robots import Robot
 from mirrorlimb.wire.schema import Button, Handle, Pose
+from support import kept_bytes
 
 PERIOD_NS = 10_000_000
 
@@ -38,15 +36,7 @@ def test_tick_allocates_nothing_that_stays(g1: Robot) -> None:
     p = Pipeline(config.load(), g1, hub)
     for k in range(200):  # warm up: engage, caches, first solves
         _drive(p, hub, k)
-    gc.collect()
-    tracemalloc.start()
-    snap0 = tracemalloc.take_snapshot()
-    for k in range(200, 1200):
-        _drive(p, hub, k)
-    gc.collect()  # what is left is held by the pipeline, not garbage waiting for a collection
-    snap1 = tracemalloc.take_snapshot()
-    tracemalloc.stop()
-    grown = sum(s.size_diff for s in snap1.compare_to(snap0, "filename") if s.size_diff > 0)
+    grown = kept_bytes(lambda: [_drive(p, hub, k) for k in range(200, 1200)])
     assert grown < 64 * 1024, f"{grown} bytes kept over 1000 ticks"
     assert p.engaged() == {"left": True, "right": True}
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import tracemalloc
 
 import numpy as np
 import pytest
@@ -21,6 +20,7 @@ from mirrorlimb.geometry import xyzw_from_rotvec
 from mirrorlimb.robots import Robot, load_robot
 from mirrorlimb.synthetic import hand as synthetic_hand
 from mirrorlimb.wire.hand_topology import INDEX_TIP, MIDDLE_TIP, THUMB_TIP, WRIST
+from support import kept_bytes
 
 SIDES = ("left", "right")
 NO_PINCH = RetargetConfig(pinch_weight=0.0)
@@ -375,13 +375,7 @@ def test_step_does_not_grow_memory(g1: Robot) -> None:
     ]
     for pos, quat in frames:
         rt.step(pos, quat)
-    tracemalloc.start()
-    before = tracemalloc.take_snapshot()
-    for k in range(1000):
-        rt.step(*frames[k % len(frames)])
-    after = tracemalloc.take_snapshot()
-    tracemalloc.stop()
-    growth = sum(s.size_diff for s in after.compare_to(before, "lineno"))
+    growth = kept_bytes(lambda: [rt.step(*frames[k % len(frames)]) for k in range(1000)])
     assert growth < 64 * 1024, growth
 
 

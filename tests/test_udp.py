@@ -5,7 +5,6 @@ from __future__ import annotations
 import asyncio
 import logging
 import socket
-import tracemalloc
 from collections.abc import AsyncIterator, Callable
 from typing import Any
 
@@ -22,6 +21,7 @@ from mirrorlimb.wire import frames
 from mirrorlimb.wire import hand_packet as hp
 from mirrorlimb.wire.hand_topology import WRIST
 from mirrorlimb.wire.schema import Hand
+from support import kept_bytes
 
 TOKEN = "udp-test-token"
 KEY = hp.derive_key(TOKEN)
@@ -286,13 +286,12 @@ def test_handle_datagram_does_not_grow_memory() -> None:
     addr = ("127.0.0.1", 40000)
     for s in range(200):
         r.handle_datagram(rows[s], addr, 10**12 + s * 16 * MS)
-    tracemalloc.start()
-    before = tracemalloc.take_snapshot()
-    for s in range(200, 1200):
-        assert r.handle_datagram(rows[s], addr, 10**12 + s * 16 * MS)
-    after = tracemalloc.take_snapshot()
-    tracemalloc.stop()
-    growth = sum(d.size_diff for d in after.compare_to(before, "filename"))
+
+    def receive_more() -> None:
+        for s in range(200, 1200):
+            assert r.handle_datagram(rows[s], addr, 10**12 + s * 16 * MS)
+
+    growth = kept_bytes(receive_more)
     assert growth < 16_000, growth  # one hand in the slot and the stats window, nothing per tick
 
 
