@@ -21,9 +21,10 @@ SyntheticHandSender`) for the whole run:
   ``server.max_message_bytes``, random binary), then the same on its input socket (and two
   messages naming no event), 20 ms apart so they meet the decoder rather than the rate cap;
 - **episodes rotate** every 60 s (--quick: 15 s) through ``POST /api/record/stop`` and
-  ``/start``. Around each rotation the operator releases both arms (squeeze let go, ``engage
-  false``) for 0.3 s: an episode opened while an arm is engaged does not replay exactly
-  (docs/recording.md#replay), so this is what an operator who wants exact replays does;
+  ``/start``. Every other episode opens with both arms engaged and moving; before the
+  others the operator releases both arms (squeeze let go, ``engage false``) and engages
+  again 0.1 s into the episode. Both kinds must replay exactly (the stages' state is in the
+  episode's ``initial_state``, docs/recording.md#replay);
 - **one episode's disk fails** (the third; --quick: the second), a third of the way in. As
   root, episodes go to a tmpfs of their own, which is then remounted with a size 64 KiB above
   what it holds: a chunk flush soon fails with ENOSPC. Without root (or when
@@ -291,9 +292,13 @@ async def _client(port: int, udp_port: int, cafile: str, plan: Plan) -> dict[str
         await asyncio.sleep(0.5)
         k = 0
         while True:
-            # released: an episode opened with both arms released replays exactly
-            await _set_engaged(op, api, False)
-            released = await _released(api)
+            # every other episode opens with both arms engaged and moving, the others just
+            # after both were released (and engage again 0.1 s in): either replays exactly
+            hold = k % 2 == 1
+            released = False
+            if not hold:
+                await _set_engaged(op, api, False)
+                released = await _released(api)
             if episodes:
                 st = (await api.status())["recording"]
                 stopped = await api.record("stop")
@@ -307,8 +312,9 @@ async def _client(port: int, udp_port: int, cafile: str, plan: Plan) -> dict[str
                 {"file": started.get("file"), "start": started, "released_at_start": released}
             )
             k += 1
-            await asyncio.sleep(0.1)
-            await _set_engaged(op, api, True)
+            if not hold:
+                await asyncio.sleep(0.1)
+                await _set_engaged(op, api, True)
             # the episode's length, or what is left of the run
             t_next = min(t_end, time.monotonic() + plan.rotate_s - 0.4)
             await asyncio.sleep(max(0.0, t_next - 1.5 - time.monotonic()))
@@ -649,6 +655,9 @@ async def _soak(
         "episodes_both_arms_engaged": engaged_ok,
         "episodes_opened_released": sum(
             1 for e in client_out["episodes"] if e.get("released_at_start")
+        ),
+        "episodes_opened_engaged": sum(
+            1 for e in client_out["episodes"] if not e.get("released_at_start")
         ),
         "recorder_drops_in_good_episodes": sum(c.get("recorder_drops", 0) for c in good),
         "failed_disk_reported": bool(failed.get("error")),

@@ -186,6 +186,9 @@ def test_quick_soak() -> None:
     # the arms were driven (or the replays would check nothing moving); a sample can fall in a
     # controller reconnect, when the squeeze is pressed anew
     assert s["episodes_both_arms_engaged"] >= 2, detail
+    # and they opened both ways: just after a release, and with both arms engaged and moving
+    opened = {bool(e.get("released_at_start")) for e in good}
+    assert opened == {True, False}, detail
 
     # the failing disk: reported through the API, the daemon went on, the next episode recorded
     fd = r["failed_disk"]

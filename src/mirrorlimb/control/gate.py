@@ -44,13 +44,14 @@ Time is passed in as ``t_ns`` (int, the sample's monotonic time); nothing reads 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 
 from mirrorlimb.config import GateConfig
-from mirrorlimb.control import kernels
+from mirrorlimb.control import carry, kernels
 from mirrorlimb.control.smoothing import PoseSmoother
 from mirrorlimb.geometry import (
     QuatTuple,
@@ -343,6 +344,30 @@ class _JointGate:
         """(n_phi,) the last executed joint command (read-only view)."""
         return self._q_warm
 
+    #: what carries from one frame to the next (see :mod:`mirrorlimb.control.carry`); the
+    #: ``_f_*`` frame record is cleared by every frame, ``counts`` only feed status
+    CARRIED: tuple[str, ...] = (
+        "_theta_ref",
+        "_theta_cand",
+        "_phi_exec",
+        "_last_sample_ns",
+        "_dt_s",
+        "_need_anchor",
+        "_chain",
+        "_ik_rejects",
+        "_joint_ramp",
+        "_ramping",
+        "_pending",
+    )
+
+    def carry_state(self) -> dict[str, Any]:
+        """What the next frame depends on besides its input."""
+        return carry.capture(self, self.CARRIED)
+
+    def restore_carry(self, state: Mapping[str, Any]) -> None:
+        """Put back a :meth:`carry_state` (replay of an episode started mid-session)."""
+        carry.apply(self, self.CARRIED, state, type(self).__name__)
+
     def _reset_common(self, theta: F64, phi: F64) -> None:
         phi = np.asarray(phi, dtype=np.float64)
         if phi.shape != (self.n_phi,) or not np.isfinite(phi).all():
@@ -514,6 +539,32 @@ class ArmGate(_JointGate):
         self._target_list = [0.0, 0.0, 0.0]
         self._target_q: QuatTuple = (0.0, 0.0, 0.0, 1.0)
         self._ramp_done = True
+
+    CARRIED = (
+        *_JointGate.CARRIED,
+        "_p_ref",
+        "_q_ref",
+        "_p_cand",
+        "_q_cand",
+        "_p_in",
+        "_q_in",
+        "_p_exec",
+        "_q_exec",
+        "_target_pos",
+        "_target_quat",
+        "_target_list",
+        "_target_q",
+        "_ramp_done",
+    )
+
+    def carry_state(self) -> dict[str, Any]:
+        out = super().carry_state()
+        out["smoother"] = self._smoother.carry_state()
+        return out
+
+    def restore_carry(self, state: Mapping[str, Any]) -> None:
+        super().restore_carry(state)
+        self._smoother.restore_carry(state.get("smoother", {}))
 
     def reset(self, pos_m: F64, quat_xyzw: F64, theta: F64, phi: F64) -> None:
         """Engage: anchor at the robot's current wrist pose (``pos_m`` (3,) m, ``quat_xyzw``)
@@ -691,6 +742,8 @@ class HandGate(_JointGate):
         self._solve = HandPreResult(True, None)
         # compile now, not in a tick
         hand_theta(np.zeros((NUM_JOINTS, 3)), np.array([0.0, 0.0, 0.0, 1.0]))
+
+    CARRIED = (*_JointGate.CARRIED, "_theta_in")
 
     def reset(self, theta: F64, phi: F64) -> None:
         """Engage: the robot hand is at ``phi`` (n_phi,) rad; the next sample re-anchors."""

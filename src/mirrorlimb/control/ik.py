@@ -35,13 +35,13 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Mapping, Sequence
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 import pinocchio as pin
 
 from mirrorlimb.config import IkConfig
-from mirrorlimb.control import kernels
+from mirrorlimb.control import carry, kernels
 from mirrorlimb.errors import RobotError
 from mirrorlimb.geometry import F64, matrix_from_xyzw, xyzw_from_matrix
 from mirrorlimb.robots.spec import ArmSpec
@@ -180,6 +180,9 @@ class _Arm:
         self.exhausted_R = np.eye(3)
         self.last_ok_q = self.rest.copy()
 
+    #: the recovery state that carries across solves (see :mod:`mirrorlimb.control.carry`)
+    CARRIED = ("seed_cursor", "exhausted", "exhausted_p", "exhausted_R", "last_ok_q", "seeds")
+
 
 class ArmIK:
     """Wrist IK for one or two arms of a Pinocchio model.
@@ -243,6 +246,16 @@ class ArmIK:
     def arm_q_indices(self, arm: str) -> np.ndarray:
         """Indices into the model's q of ``arm``'s joints (shoulder to wrist), a copy."""
         return self._arms[arm].q_idx.copy()
+
+    def carry_state(self) -> dict[str, Any]:
+        """Per arm, the restart memory the next solve depends on besides its warm start
+        (the seed order and cursor, whether restarts pause, the last good solution)."""
+        return {name: carry.capture(a, _Arm.CARRIED) for name, a in self._arms.items()}
+
+    def restore_carry(self, state: Mapping[str, Any]) -> None:
+        """Put back a :meth:`carry_state` (replay of an episode started mid-session)."""
+        for name, a in self._arms.items():
+            carry.apply(a, _Arm.CARRIED, state.get(name, {}), f"the {name} arm's IK")
 
     # ------------------------------------------------------------------ public API
 

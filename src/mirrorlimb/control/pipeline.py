@@ -50,9 +50,9 @@ from mirrorlimb.control.records import (
 from mirrorlimb.control.retarget import HandMapper, make_retargeter
 from mirrorlimb.control.task import TaskMonitor, object_rows
 from mirrorlimb.control.teleop import ArmIntent, ArmTeleop, Event, Source
-from mirrorlimb.errors import StateError
+from mirrorlimb.errors import RecordingError, StateError
 from mirrorlimb.geometry import F64
-from mirrorlimb.inputs.hub import InputHub, Sample, SlotSnapshot
+from mirrorlimb.inputs.hub import InputHub, Sample, SlotSnapshot, sample_from_json, sample_json
 from mirrorlimb.robots import Robot
 from mirrorlimb.robots.task import Layout, layout_json, sample_layout
 from mirrorlimb.sim.simulation import Sim
@@ -308,8 +308,81 @@ class Pipeline:
             # the open period's physics already run, and when the last command was computed
             # (how far the next one may move the joints)
             "period_substeps_done": self._period_done,
+            "period_start_ns": self._period_start_ns,
             "last_command_ns": self._last_command_ns,
+            # what each stage carries into the next step (anchors, gate references, the IK's
+            # restart memory, the finger retargeter's warm start): replay starts from it, so
+            # an episode may open with an arm engaged or just released
+            "carry": self.carry_state(),
         }
+
+    def carry_state(self) -> dict[str, Any]:
+        """Every stage's state that carries into the next step, as JSON values."""
+        return {
+            "arms": {
+                side: {"teleop": a.teleop.carry_state(), "gate": a.gate.carry_state()}
+                for side, a in self.arms.items()
+            },
+            "hands": {
+                side: {
+                    "gate": h.gate.carry_state(),
+                    "mapper": h.mapper.carry_state(),
+                    "theta": h.theta.tolist(),
+                }
+                for side, h in self.hands.items()
+            },
+            "ik": self.ik.carry_state(),
+            "inputs": self._slots_state(),
+        }
+
+    def _slots_state(self) -> dict[str, Any]:
+        """The newest sample of each arm's input slots, and whether the arm has seen it: a step
+        holds on (and engages from) a sample that came before the episode."""
+        snap = SlotSnapshot()
+        self.hub.snapshot_slots(snap)
+        out: dict[str, Any] = {}
+        for kind, slots in (("handle", snap.handle), ("hand", snap.hand)):
+            out[kind] = {}
+            for side, arm in self.arms.items():
+                version, sample = slots.get(side, (0, None))
+                seen = arm.seen_handle if kind == "handle" else arm.seen_hand
+                out[kind][side] = {
+                    "sample": None if sample is None else sample_json(sample),
+                    "fresh": version != seen,
+                }
+        return out
+
+    def _restore_slots(self, state: dict[str, Any]) -> None:
+        for kind in ("handle", "hand"):
+            slots = self.hub.handle if kind == "handle" else self.hub.hand
+            for side, arm in self.arms.items():
+                entry = state.get(kind, {}).get(side)
+                if entry is None:
+                    continue
+                raw = entry.get("sample")
+                version = slots[side].restore(None if raw is None else sample_from_json(raw))
+                seen = version - 1 if entry.get("fresh") else version
+                if kind == "handle":
+                    arm.seen_handle = seen
+                else:
+                    arm.seen_hand = seen
+
+    def restore_carry(self, state: dict[str, Any]) -> None:
+        """Put back a :meth:`carry_state`; a side it does not name is a RecordingError."""
+        arms, hands = state.get("arms", {}), state.get("hands", {})
+        for side, a in self.arms.items():
+            if side not in arms:
+                raise RecordingError(f"initial state: no carried state for the {side} arm")
+            a.teleop.restore_carry(arms[side]["teleop"])
+            a.gate.restore_carry(arms[side]["gate"])
+        for side, h in self.hands.items():
+            if side not in hands:
+                raise RecordingError(f"initial state: no carried state for the {side} hand")
+            h.gate.restore_carry(hands[side]["gate"])
+            h.mapper.restore_carry(hands[side]["mapper"])
+            h.theta[:] = hands[side]["theta"]
+        self.ik.restore_carry(state.get("ik", {}))
+        self._restore_slots(state.get("inputs", {}))
 
     def restore(self, state: dict[str, Any], scene: dict[str, Any] | None = None) -> None:
         """Start from a state :meth:`initial_state` gave (replay of a mid-session episode);
@@ -319,10 +392,15 @@ class Pipeline:
         self.sim.restore(state)
         done = state.get("period_substeps_done")
         self._period_done = None if done is None else int(done)
+        self._period_start_ns = int(state.get("period_start_ns", 0))
         last = state.get("last_command_ns")
         self._last_command_ns = None if last is None else int(last)
-        for arm in self.arms.values():
-            arm.teleop.restore_last_step(self._last_command_ns)
+        carried = state.get("carry")
+        if carried is not None:
+            self.restore_carry(carried)
+        else:  # recorded before the stages' state was (an episode opened released)
+            for arm in self.arms.values():
+                arm.teleop.restore_last_step(self._last_command_ns)
         if scene is not None:
             self.scene_seed = scene.get("seed")
         poses = self.sim.object_poses(self._obj_poses)

@@ -30,15 +30,17 @@ from __future__ import annotations
 
 import logging
 import math
-from typing import NamedTuple, Protocol
+from collections.abc import Mapping
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
 from mirrorlimb.config import RetargetConfig
+from mirrorlimb.control import carry
 from mirrorlimb.control import kernels as kernel
-from mirrorlimb.errors import RobotError
+from mirrorlimb.errors import RecordingError, RobotError
 from mirrorlimb.geometry import F64, matrix_from_xyzw, xyzw_from_matrix
 from mirrorlimb.robots.spec import HandSpec
 from mirrorlimb.wire.hand_topology import (
@@ -110,6 +112,14 @@ class HandMapper(Protocol):
         """Joint targets for a tracked hand (``(26, 3)`` positions, ``(26, 4)`` orientations,
         robot frame), starting from ``q_warm_rad`` where the mapper iterates; non-finite input
         repeats the previous output."""
+        ...
+
+    def carry_state(self) -> dict[str, Any]:
+        """What the next call depends on besides its input (:mod:`mirrorlimb.control.carry`)."""
+        ...
+
+    def restore_carry(self, state: Mapping[str, Any]) -> None:
+        """Put back a :meth:`carry_state` (replay of an episode started mid-session)."""
         ...
 
 
@@ -438,6 +448,41 @@ class DexRetargeter:
             out.append((pts - self._p_model_wrist) @ self._R_model_wrist)
         return out
 
+    #: the warm start, restart schedule and cost weights that carry from one step to the next
+    CARRIED = (
+        "_q",
+        "_q_prev",
+        "_have_prev",
+        "_seed_next",
+        "_restart_wait",
+        "_restart_failures",
+        "_restart_pause",
+        "_restart_floor_m",
+        "_beta",
+        "_W",
+        "_b",
+        "_c0",
+        "_err_out",
+        "_closure_q",
+        "scale",
+    )
+
+    def carry_state(self) -> dict[str, Any]:
+        out = carry.capture(self, self.CARRIED)
+        last = self._last
+        out["last"] = [last.q_rad.tolist(), last.tip_err_m, last.iterations, last.pinch]
+        return out
+
+    def restore_carry(self, state: Mapping[str, Any]) -> None:
+        what = f"hand {self.hand.name}'s retargeter"
+        carry.apply(self, self.CARRIED, state, what)
+        last = state.get("last")
+        if last is not None:
+            q = np.asarray(last[0], dtype=np.float64)
+            if q.shape != self._last.q_rad.shape:
+                raise RecordingError(f"initial state of {what}: a last result of shape {q.shape}")
+            self._last = RetargetResult(q, float(last[1]), int(last[2]), float(last[3]))
+
     def reset(self) -> None:
         """Forget the warm start: the next step starts from the cold seed (half closed)."""
         self._q[:] = self._seeds[0]
@@ -702,6 +747,14 @@ class GripperMapper:
             self.open_q, self.closed_q = self.upper.copy(), self.lower.copy()
         self._last_q = self.open_q.copy()
         self.held_count = 0
+
+    CARRIED = ("_last_q",)
+
+    def carry_state(self) -> dict[str, Any]:
+        return carry.capture(self, self.CARRIED)
+
+    def restore_carry(self, state: Mapping[str, Any]) -> None:
+        carry.apply(self, self.CARRIED, state, f"gripper {self.hand.name}")
 
     @property
     def open_q_rad(self) -> F64:

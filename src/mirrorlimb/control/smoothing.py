@@ -17,10 +17,14 @@ Time comes in as ``t_ns`` (int, monotonic ns); nothing here reads the clock.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any
+
 import numpy as np
 from numpy.typing import NDArray
 
 from mirrorlimb.config import GateConfig
+from mirrorlimb.control import carry
 from mirrorlimb.geometry import (
     QuatTuple,
     conjugate_tuple_xyzw,
@@ -69,6 +73,15 @@ class ConstantVelocityKalman:
         """Last velocity gain (1/s)."""
         self.dt_s = 0.0
         """Last prediction step (s, clamped)."""
+
+    #: what carries from one step to the next (see :mod:`mirrorlimb.control.carry`)
+    CARRIED = ("_pos", "_vel", "_p00", "_p01", "_p11", "_t_ns", "k0", "k1", "dt_s")
+
+    def carry_state(self) -> dict[str, Any]:
+        return carry.capture(self, self.CARRIED)
+
+    def restore_carry(self, state: Mapping[str, Any]) -> None:
+        carry.apply(self, self.CARRIED, state, "the Kalman filter")
 
     def reset(self, t_ns: int, pos_m: F64 | tuple[float, ...] | list[float]) -> None:
         """Restart at ``pos_m`` (3,), m, at rest, with the initial covariance."""
@@ -149,6 +162,18 @@ class PoseSmoother:
         self.quat_xyzw: F64 = np.array([0.0, 0.0, 0.0, 1.0])
         self._q: QuatTuple = (0.0, 0.0, 0.0, 1.0)
         self._w = [0.0, 0.0, 0.0]  # body angular velocity, rad/s
+
+    CARRIED = ("pos_m", "quat_xyzw", "_q", "_w")
+
+    def carry_state(self) -> dict[str, Any]:
+        """What the next step depends on besides its input (:mod:`mirrorlimb.control.carry`)."""
+        out = carry.capture(self, self.CARRIED)
+        out["kalman"] = self._kf.carry_state()
+        return out
+
+    def restore_carry(self, state: Mapping[str, Any]) -> None:
+        carry.apply(self, self.CARRIED, state, "the pose smoother")
+        self._kf.restore_carry(state.get("kalman", {}))
 
     def reset(self, t_ns: int, pos_m: list[float], quat_xyzw: QuatTuple) -> None:
         """Restart at rest at the given pose (``pos_m`` m, unit ``quat_xyzw``)."""

@@ -34,11 +34,14 @@ from __future__ import annotations
 
 import enum
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from mirrorlimb.config import TeleopConfig
+from mirrorlimb.control import carry
 from mirrorlimb.geometry import (
     F64,
     conjugate_tuple_xyzw,
@@ -187,6 +190,50 @@ class ArmTeleop:
 
     def reset_finetune(self) -> None:
         self._finetune_rad[:] = 0.0
+
+    #: what carries from one step to the next (an episode's initial state; see control.carry)
+    CARRIED = (
+        "_step_dt_s",
+        "_last_step_ns",
+        "_anchor_in_pos",
+        "_anchor_in_quat",
+        "_anchor_robot_pos",
+        "_anchor_robot_quat",
+        "_finetune_rad",
+        "_external_engage",
+        "_squeeze_blocked",
+        "_prev_buttons",
+        "_discard_since_ns",
+        "_discard_fired",
+        "_reset_since_ns",
+        "_reset_fired",
+        "_pinch_since_ns",
+        "_pinch_latched",
+        "_gesture_engaged",
+        "_last_source",
+    )
+    #: the intent fields a step does not rewrite before reading
+    INTENT_CARRIED = (
+        "source",
+        "engaged",
+        "has_target",
+        "target_pos_m",
+        "target_quat_xyzw",
+        "closure",
+        "theta",
+    )
+
+    def carry_state(self) -> dict[str, Any]:
+        """What the next step depends on besides its input (:mod:`mirrorlimb.control.carry`)."""
+        out = carry.capture(self, self.CARRIED)
+        out["intent"] = carry.capture(self.intent, self.INTENT_CARRIED)
+        return out
+
+    def restore_carry(self, state: Mapping[str, Any]) -> None:
+        """Put back a :meth:`carry_state` (replay of an episode started mid-session)."""
+        what = f"the {self.side} arm's teleop"
+        carry.apply(self, self.CARRIED, state, what)
+        carry.apply(self.intent, self.INTENT_CARRIED, state.get("intent", {}), what)
 
     # -- per tick ---------------------------------------------------------------------------
 

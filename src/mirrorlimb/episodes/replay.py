@@ -13,13 +13,13 @@ of samples, so each tick sees exactly the samples it saw live. Control steps on 
 between ticks (``/command/input``, ``control.on_input``) are replayed in the file's order the
 same way, each at its recorded time and physics substep (``Pipeline.react``), and checked like
 ticks. The pipeline starts from the
-state recorded in the episode's metadata (``initial_state``: commanded and simulated joints),
-and engage and scene-reset requests from the page or the API are applied at the ticks that
-recorded them.
-An episode that starts with the daemon (``serve --record``, ``demo``) or while both arms are
-disengaged therefore replays identically: same input, same commands (the check's default
-tolerance is 1e-9 rad). One started while an arm is engaged starts with teleop and gate state
-replay cannot know (engage anchors, filters); its first engaged motion may then differ.
+state recorded in the episode's metadata (``initial_state``: commanded and simulated joints and
+what each stage carries into its next step, :meth:`Pipeline.carry_state`), and engage and
+scene-reset requests from the page or the API are applied at the ticks that recorded them.
+An episode therefore replays identically wherever in a session it opened, an arm engaged or
+not: same input, same commands (the check's default tolerance is 1e-9 rad). Files recorded
+before the carried state was (no ``carry`` key) start from fresh stages: exact when the
+episode opened with the daemon (``serve --record``, ``demo``), not always otherwise.
 """
 
 from __future__ import annotations

@@ -20,6 +20,11 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
 
+import numpy as np
+
+from mirrorlimb.errors import RecordingError
+from mirrorlimb.wire.schema import Button, Hand, Handle, Pose
+
 T = TypeVar("T")
 
 NS_PER_S = 1_000_000_000
@@ -92,6 +97,14 @@ class LatestSlot(Generic[T]):
             self._sample = None
             self._version += 1
             self._counter.count += 1
+
+    def restore(self, sample: Sample[T] | None) -> int:
+        """Hold ``sample`` as if it had been put, without counting it as ingested (replay of
+        an episode that opened while it was the newest); returns the slot's new version."""
+        with self._lock:
+            self._sample = sample
+            self._version += 1
+            return self._version
 
 
 class StreamStats:
@@ -228,3 +241,78 @@ class SlotSnapshot:
     handle: dict[str, tuple[int, Sample[Any] | None]] = field(default_factory=dict)
     hand: dict[str, tuple[int, Sample[Any] | None]] = field(default_factory=dict)
     ingest_count: int = 0
+
+
+# -- samples as JSON (an episode's initial state holds the newest sample of each slot) ----------
+
+
+def _pose_json(p: Pose) -> list[list[float]]:
+    return [p.position.tolist(), p.orientation_xyzw.tolist()]
+
+
+def _pose(v: Any) -> Pose:
+    return Pose(np.asarray(v[0], dtype=np.float64), np.asarray(v[1], dtype=np.float64))
+
+
+def sample_json(sample: Sample[Any]) -> dict[str, Any]:
+    """A :class:`Sample` of a :class:`~mirrorlimb.wire.schema.Handle` or
+    :class:`~mirrorlimb.wire.schema.Hand` as JSON values; :func:`sample_from_json` inverts it
+    exactly."""
+    f = sample.frame
+    out: dict[str, Any] = {
+        "seq": sample.seq,
+        "recv_ns": sample.recv_ns,
+        "source": sample.source,
+        "timestamp_ms": sample.timestamp_ms,
+    }
+    if isinstance(f, Handle):
+        out["handle"] = {
+            "id": f.id,
+            "handedness": f.handedness,
+            "profiles": list(f.profiles),
+            "buttons": [[b.pressed, b.touched, b.value] for b in f.buttons],
+            "axes": f.axes.tolist(),
+            "pose": _pose_json(f.pose),
+            "target_ray_pose": None if f.target_ray_pose is None else _pose_json(f.target_ray_pose),
+        }
+    elif isinstance(f, Hand):
+        out["hand"] = {
+            "id": f.id,
+            "handedness": f.handedness,
+            "pose": _pose_json(f.pose),
+            "joint_positions": f.joint_positions.tolist(),
+            "joint_orientations_xyzw": f.joint_orientations_xyzw.tolist(),
+        }
+    else:
+        raise TypeError(f"a sample of {type(f).__name__} has no JSON form")
+    return out
+
+
+def sample_from_json(d: dict[str, Any]) -> Sample[Any]:
+    """The :class:`Sample` :func:`sample_json` gave; RecordingError when it is not one."""
+    try:
+        frame: Handle | Hand
+        if "handle" in d:
+            h = d["handle"]
+            ray = h["target_ray_pose"]
+            frame = Handle(
+                str(h["id"]),
+                str(h["handedness"]),
+                tuple(str(p) for p in h["profiles"]),
+                tuple(Button(bool(b[0]), bool(b[1]), float(b[2])) for b in h["buttons"]),
+                np.asarray(h["axes"], dtype=np.float64),
+                _pose(h["pose"]),
+                None if ray is None else _pose(ray),
+            )
+        else:
+            h = d["hand"]
+            pos = np.asarray(h["joint_positions"], dtype=np.float64)
+            quat = np.asarray(h["joint_orientations_xyzw"], dtype=np.float64)
+            if pos.shape != (26, 3) or quat.shape != (26, 4):
+                raise ValueError(f"hand joints of shapes {pos.shape}, {quat.shape}")
+            frame = Hand(str(h["id"]), str(h["handedness"]), _pose(h["pose"]), pos, quat)
+        return Sample(
+            frame, int(d["seq"]), int(d["recv_ns"]), str(d["source"]), int(d["timestamp_ms"])
+        )
+    except (KeyError, IndexError, TypeError, ValueError) as exc:
+        raise RecordingError(f"initial state: an input sample cannot be read: {exc}") from exc

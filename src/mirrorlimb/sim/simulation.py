@@ -243,6 +243,8 @@ class Sim:
             "act": d.act.tolist(),
             "ctrl": d.ctrl.tolist(),
             "time": float(d.time),
+            # the constraint solver starts from it: without it contacts resolve differently
+            "qacc_warmstart": d.qacc_warmstart.tolist(),
         }
 
     def restore(self, state: Mapping[str, Any]) -> None:
@@ -255,6 +257,9 @@ class Sim:
         d.ctrl[:] = state["ctrl"]
         d.time = state["time"]
         mujoco.mj_forward(self.model, d)
+        warm = state.get("qacc_warmstart")
+        if warm is not None:  # after mj_forward, which overwrites it
+            d.qacc_warmstart[:] = warm
 
     def contacts(self) -> list[tuple[str, str]]:
         """Body-name pairs of the active contacts (for tests and diagnostics)."""

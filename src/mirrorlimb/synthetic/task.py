@@ -132,7 +132,8 @@ class PickPlacePlan:
         held = np.asarray(object_m, dtype=np.float64) - np.asarray(wrist_m, dtype=np.float64)
         self.place_shift_m = self._grasp_world - held
         self.place_shift_m[2] = min(self.place_shift_m[2], 0.02)  # never push it into the target
-        return self.place_shift_m.copy()
+        shift: F64 = self.place_shift_m.copy()
+        return shift
 
     def _wrist(self, wp: Waypoint) -> F64:
         return wp.wrist_m + self.place_shift_m if wp.name in _PLACING else wp.wrist_m
