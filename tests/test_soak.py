@@ -187,14 +187,17 @@ def test_quick_soak() -> None:
     # controller reconnect, when the squeeze is pressed anew
     assert s["episodes_both_arms_engaged"] >= 2, detail
     # and they opened both ways: just after a release, and with both arms engaged and moving
-    opened = {bool(e.get("released_at_start")) for e in good}
-    assert opened == {True, False}, detail
+    # (the failing-disk episode is one of them: its prefix must replay exactly too, below)
+    opened = {bool(e["released_at_start"]) for e in r["operator_episodes"]}
+    assert opened == {True, False}, r["operator_episodes"]
 
     # the failing disk: reported through the API, the daemon went on, the next episode recorded
     fd = r["failed_disk"]
     assert fd["error"] and ("No space left" in fd["error"] or "too large" in fd["error"]), fd
     assert fd["api_state_before_stop"] == "error" and fd["control_alive"], fd
     assert fd["episode"]["exists"] and not fd["episode"]["complete"], fd
+    prefix = fd["episode"]["replay"]
+    assert prefix["ok"] and prefix["max_abs_diff_rad"] == 0.0 and prefix["ticks"] > 100, fd
     names = [e["file"] for e in r["episodes"]]
     assert names.index(fd["episode"]["file"]) < len(names) - 1, "no episode after the failure"
 
