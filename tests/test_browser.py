@@ -232,9 +232,13 @@ def test_hand_tracking_arrives_as_26_joint_hands(page: Any, server: ServerThread
 def test_switching_controllers_hands_controllers_mid_session_keeps_input_flowing(
     page: Any, server: ServerThread
 ) -> None:
-    """No page action between the switches: the page sends what the runtime reports."""
+    """No page action between the switches: the page sends what the runtime reports, and none
+    of it is dropped. (The drop counts are compared with the test's start: a frame still in
+    flight from the session the reconnect test dropped is rightly counted as
+    ``not_controller``.)"""
     set_mode(page, "controllers")
     fresh_sample(server, "handle", "right")
+    drops_before = {s: dict(server.hub.stats[s].drops) for s in ("webxr_handle", "webxr_hand")}
     set_mode(page, "hands")
     for side in ("left", "right"):
         hand = fresh_sample(server, "hand", side)
@@ -252,8 +256,8 @@ def test_switching_controllers_hands_controllers_mid_session_keeps_input_flowing
     hand_seq = server.hub.hand["right"].get().seq
     fresh_sample(server, "handle", "right")
     assert server.hub.hand["right"].get().seq == hand_seq
-    assert server.hub.stats["webxr_handle"].drops == {}
-    assert server.hub.stats["webxr_hand"].drops == {}
+    for stream, before in drops_before.items():
+        assert server.hub.stats[stream].drops == before, stream
 
 
 def test_page_without_token_pairs_with_the_code_and_connects(
