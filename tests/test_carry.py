@@ -108,7 +108,9 @@ def _session(robot: Robot, tmp_path: Path) -> list[Path]:
                 saved = rec.stop()
                 assert saved is not None
                 files.append(saved)
-            rec.start(metadata={"initial_state": p.initial_state(), "scene": p.scene_state()})
+            state = p.initial_state()
+            state["udp"] = stream.carry_state()  # as the daemon's episode metadata
+            rec.start(metadata={"initial_state": state, "scene": p.scene_state()})
     saved = rec.stop()
     assert saved is not None
     files.append(saved)
@@ -198,3 +200,47 @@ def test_ik_restart_memory_carries_over(g1: Robot) -> None:
         diverged |= ra.arms["right"][:6] != rf.arms["right"][:6]
         diverged |= a.carry_state() != fresh.carry_state()
     assert diverged
+
+
+def test_the_udp_stream_judges_datagrams_after_the_start_as_it_did_live() -> None:
+    """A late packet, a packet with joints masked out and a delayed (stale) one right after an
+    episode opens: the replayed stream, restored from the carried state, takes or drops each
+    as the live one did; a fresh stream takes all three."""
+    from mirrorlimb.inputs.udp import HandStream
+    from mirrorlimb.wire.hand_packet import ALL_VALID, derive_key, encode_mirrorlimb
+    from mirrorlimb.wire.hand_topology import NUM_JOINTS
+
+    cfg = config.Config().udp
+    key = derive_key(TOKEN)
+    pos = np.tile([0.1, 1.0, 0.3], (NUM_JOINTS, 1))
+    quat = np.tile([0.0, 0.0, 0.0, 1.0], (NUM_JOINTS, 1))
+    ms = 1_000_000
+
+    def pkt(seq: int, mask: int = ALL_VALID) -> bytes:
+        return encode_mirrorlimb(1, seq, seq * 16 * ms, pos + 0.001 * seq, quat, mask, key)
+
+    live = HandStream(cfg, InputHub(), token=TOKEN)
+    for seq in range(1, 51):  # before the episode: the clock baseline and the sequence
+        assert live.handle_datagram(pkt(seq), ("127.0.0.1", 40000), 5 * ms + seq * 16 * ms)
+    state = json.loads(json.dumps(live.carry_state()))
+    replayed = HandStream(cfg, InputHub())
+    replayed.restore_carry(state)
+    fresh = HandStream(cfg, InputHub())
+    one_joint_lost = ALL_VALID & ~(1 << 3)  # a thumb joint: filled from the last pose
+    after = [
+        (pkt(48), 5 * ms + 51 * 16 * ms),  # late: a newer pose is already in place
+        (pkt(52, one_joint_lost), 5 * ms + 52 * 16 * ms),
+        (pkt(53), 5 * ms + 53 * 16 * ms + 600 * ms),  # 600 ms later than its stream: stale
+        (pkt(54), 5 * ms + 54 * 16 * ms),
+    ]
+    verdicts = {"live": [], "replayed": [], "fresh": []}
+    for data, recv in after:
+        verdicts["live"].append(live.handle_datagram(data, ("127.0.0.1", 40000), recv))
+        verdicts["replayed"].append(replayed.replay_datagram(data, recv))
+        verdicts["fresh"].append(fresh.replay_datagram(data, recv))
+    assert verdicts["live"] == [False, True, False, True]
+    assert verdicts["replayed"] == verdicts["live"]
+    assert verdicts["fresh"] != verdicts["live"]
+    a, b = live._hub.hand["right"].get(), replayed._hub.hand["right"].get()
+    assert a is not None and b is not None
+    np.testing.assert_array_equal(a.frame.joint_positions, b.frame.joint_positions)

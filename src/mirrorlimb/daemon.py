@@ -691,8 +691,11 @@ class Daemon:
         """The start metadata: replay's initial state, the scene (seed, layout), the task.
         Called between ticks (under the control lock)."""
         p = self.pipeline
+        state = p.initial_state()
+        if self.udp is not None:  # on the event loop, which also takes in the datagrams
+            state["udp"] = self.udp.carry_state()
         meta: dict[str, Any] = {
-            "initial_state": p.initial_state(),
+            "initial_state": state,
             "scene": p.scene_state(),
             "motion_scale": p.motion_scale,
         }

@@ -50,8 +50,9 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from mirrorlimb import carry
 from mirrorlimb.config import GateConfig
-from mirrorlimb.control import carry, kernels
+from mirrorlimb.control import kernels
 from mirrorlimb.control.smoothing import PoseSmoother
 from mirrorlimb.geometry import (
     QuatTuple,
@@ -344,7 +345,7 @@ class _JointGate:
         """(n_phi,) the last executed joint command (read-only view)."""
         return self._q_warm
 
-    #: what carries from one frame to the next (see :mod:`mirrorlimb.control.carry`); the
+    #: what carries from one frame to the next (see :mod:`mirrorlimb.carry`); the
     #: ``_f_*`` frame record is cleared by every frame, ``counts`` only feed status
     CARRIED: tuple[str, ...] = (
         "_theta_ref",

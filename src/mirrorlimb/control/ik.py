@@ -40,8 +40,9 @@ from typing import Any, NamedTuple
 import numpy as np
 import pinocchio as pin
 
+from mirrorlimb import carry
 from mirrorlimb.config import IkConfig
-from mirrorlimb.control import carry, kernels
+from mirrorlimb.control import kernels
 from mirrorlimb.errors import RobotError
 from mirrorlimb.geometry import F64, matrix_from_xyzw, xyzw_from_matrix
 from mirrorlimb.robots.spec import ArmSpec
@@ -180,7 +181,7 @@ class _Arm:
         self.exhausted_R = np.eye(3)
         self.last_ok_q = self.rest.copy()
 
-    #: the recovery state that carries across solves (see :mod:`mirrorlimb.control.carry`)
+    #: the recovery state that carries across solves (see :mod:`mirrorlimb.carry`)
     CARRIED = ("seed_cursor", "exhausted", "exhausted_p", "exhausted_R", "last_ok_q", "seeds")
 
 

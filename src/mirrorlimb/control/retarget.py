@@ -37,8 +37,8 @@ import numpy as np
 import pinocchio as pin
 from numpy.typing import NDArray
 
+from mirrorlimb import carry
 from mirrorlimb.config import RetargetConfig
-from mirrorlimb.control import carry
 from mirrorlimb.control import kernels as kernel
 from mirrorlimb.errors import RecordingError, RobotError
 from mirrorlimb.geometry import F64, matrix_from_xyzw, xyzw_from_matrix
@@ -115,7 +115,7 @@ class HandMapper(Protocol):
         ...
 
     def carry_state(self) -> dict[str, Any]:
-        """What the next call depends on besides its input (:mod:`mirrorlimb.control.carry`)."""
+        """What the next call depends on besides its input (:mod:`mirrorlimb.carry`)."""
         ...
 
     def restore_carry(self, state: Mapping[str, Any]) -> None:

@@ -23,8 +23,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from mirrorlimb import carry
 from mirrorlimb.config import GateConfig
-from mirrorlimb.control import carry
 from mirrorlimb.geometry import (
     QuatTuple,
     conjugate_tuple_xyzw,
@@ -74,7 +74,7 @@ class ConstantVelocityKalman:
         self.dt_s = 0.0
         """Last prediction step (s, clamped)."""
 
-    #: what carries from one step to the next (see :mod:`mirrorlimb.control.carry`)
+    #: what carries from one step to the next (see :mod:`mirrorlimb.carry`)
     CARRIED = ("_pos", "_vel", "_p00", "_p01", "_p11", "_t_ns", "k0", "k1", "dt_s")
 
     def carry_state(self) -> dict[str, Any]:
@@ -166,7 +166,7 @@ class PoseSmoother:
     CARRIED = ("pos_m", "quat_xyzw", "_q", "_w")
 
     def carry_state(self) -> dict[str, Any]:
-        """What the next step depends on besides its input (:mod:`mirrorlimb.control.carry`)."""
+        """What the next step depends on besides its input (:mod:`mirrorlimb.carry`)."""
         out = carry.capture(self, self.CARRIED)
         out["kalman"] = self._kf.carry_state()
         return out

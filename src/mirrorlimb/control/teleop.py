@@ -40,8 +40,8 @@ from typing import Any
 
 import numpy as np
 
+from mirrorlimb import carry
 from mirrorlimb.config import TeleopConfig
-from mirrorlimb.control import carry
 from mirrorlimb.geometry import (
     F64,
     conjugate_tuple_xyzw,
@@ -191,7 +191,7 @@ class ArmTeleop:
     def reset_finetune(self) -> None:
         self._finetune_rad[:] = 0.0
 
-    #: what carries from one step to the next (an episode's initial state; see control.carry)
+    #: what carries from one step to the next (an episode's initial state; see mirrorlimb.carry)
     CARRIED = (
         "_step_dt_s",
         "_last_step_ns",
@@ -224,7 +224,7 @@ class ArmTeleop:
     )
 
     def carry_state(self) -> dict[str, Any]:
-        """What the next step depends on besides its input (:mod:`mirrorlimb.control.carry`)."""
+        """What the next step depends on besides its input (:mod:`mirrorlimb.carry`)."""
         out = carry.capture(self, self.CARRIED)
         out["intent"] = carry.capture(self.intent, self.INTENT_CARRIED)
         return out

@@ -14,7 +14,8 @@ between ticks (``/command/input``, ``control.on_input``) are replayed in the fil
 same way, each at its recorded time and physics substep (``Pipeline.react``), and checked like
 ticks. The pipeline starts from the
 state recorded in the episode's metadata (``initial_state``: commanded and simulated joints and
-what each stage carries into its next step, :meth:`Pipeline.carry_state`), and engage and
+what each stage carries into its next step, :meth:`Pipeline.carry_state`; the UDP stream's
+sequence, clock and last pose, :meth:`HandStream.carry_state`), and engage and
 scene-reset requests from the page or the API are applied at the ticks that recorded them.
 An episode therefore replays identically wherever in a session it opened, an arm engaged or
 not: same input, same commands (the check's default tolerance is 1e-9 rad). Files recorded
@@ -179,12 +180,15 @@ def replay(
     hub = InputHub()
     pipeline = Pipeline(cfg, robot, hub)
     base = 0
+    state: dict[str, Any] = {}
     if "initial_state" in meta:
         state = json.loads(meta["initial_state"])
         scene = json.loads(meta["scene"]) if "scene" in meta else None
         pipeline.restore(state, scene)
         base = int(state.get("ingest_count", 0))
     udp = HandStream(cfg.udp, hub)
+    if "udp" in state:
+        udp.restore_carry(state["udp"])  # the stream's sequence, clock and last pose
     names = robot.joint_names
 
     recorder: Recorder | None = None

@@ -23,19 +23,22 @@ from __future__ import annotations
 
 import ipaddress
 import logging
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from mirrorlimb import carry
 from mirrorlimb.config import UdpConfig
-from mirrorlimb.errors import ConfigError, ProtocolError
+from mirrorlimb.errors import ConfigError, ProtocolError, RecordingError
 from mirrorlimb.inputs.hub import InputHub, Sample
 from mirrorlimb.logs import RateLimitedLog
 from mirrorlimb.wire.hand_packet import (
     ALL_VALID,
     CRITICAL_MASK,
     ReplayGuard,
+    StreamState,
     decode_packet,
     derive_key,
 )
@@ -46,6 +49,11 @@ log = logging.getLogger(__name__)
 
 RAW_SOURCE = "udp"
 REPLAY_SOURCE = "udp:replay"
+#: a stream's bookkeeping, as carried into an episode's initial state
+_STREAM_FIELDS = (
+    "highest_seq", "seen_bits", "offset_ns", "offset_at_ns", "last_accept_ns",
+    "received", "lost", "reordered", "resyncs",
+)  # fmt: skip
 STATS_NAME = "udp_hand"
 _HAND_IDS = ("udp-left", "udp-right")
 _MAX_CACHED_SOURCES = 256
@@ -182,6 +190,54 @@ class HandStream:
             self.legacy_accepted += 1
         self.accepted += 1
         return True
+
+    # -- an episode's initial state ---------------------------------------------------------
+
+    def carry_state(self) -> dict[str, Any]:
+        """What decides the next datagrams' verdicts besides themselves, as JSON values: per
+        hand the active source's sequence and clock bookkeeping (a late, replayed or stale
+        packet is judged against it), the last pose (masked joints are filled from it) and
+        the legacy sequence counter. Replay starts its stream from it
+        (:meth:`restore_carry`)."""
+        g = self._guard
+        hands = []
+        for hand_id in (0, 1):
+            active, last_ns = g._active[hand_id]
+            st = g.streams.get((active, hand_id)) if active else None
+            prev = self._prev_robot[hand_id]
+            hands.append(
+                {
+                    "active": bool(active),
+                    "active_ns": last_ns,
+                    "stream": None if st is None else carry.capture(st, _STREAM_FIELDS),
+                    "prev_pose": None if prev is None else prev.tolist(),
+                    "legacy_seq": self._legacy_seq[hand_id],
+                }
+            )
+        return {"hands": hands}
+
+    def restore_carry(self, state: Mapping[str, Any], source: str = REPLAY_SOURCE) -> None:
+        """Put back a :meth:`carry_state`, the active streams under ``source`` (replay's one
+        source: the recording holds no address)."""
+        hands = state.get("hands")
+        if not isinstance(hands, list) or len(hands) != 2:
+            raise RecordingError("initial state of the UDP stream: two hands expected")
+        g = self._guard
+        for hand_id, h in enumerate(hands):
+            if h.get("active"):
+                g._active[hand_id] = (source, int(h["active_ns"]))
+            st = h.get("stream")
+            if st is not None:
+                stream = StreamState(0, 0, 0, 0, 0)
+                carry.apply(stream, _STREAM_FIELDS, st, "the UDP stream")
+                g.streams[(source, hand_id)] = stream
+            prev = h.get("prev_pose")
+            if prev is not None:
+                pose = np.asarray(prev, dtype=np.float64)
+                if pose.shape != (NUM_JOINTS, 7):
+                    raise RecordingError(f"initial state of the UDP stream: pose of {pose.shape}")
+                self._prev_robot[hand_id] = pose
+            self._legacy_seq[hand_id] = int(h.get("legacy_seq", 0))
 
     def snapshot(self) -> dict[str, Any]:
         """JSON-ready counters: datagrams, accepted, drops by reason, loss from sequence gaps."""
