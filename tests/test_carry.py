@@ -20,7 +20,7 @@ from mirrorlimb.errors import RecordingError
 from mirrorlimb.inputs.hub import InputHub
 from mirrorlimb.inputs.udp import HandStream
 from mirrorlimb.inputs.webxr import ingest_payload
-from mirrorlimb.robots import Robot
+from mirrorlimb.robots import Robot, load_robot
 from mirrorlimb.synthetic.hand import PRESETS, SyntheticHandSender, interpolate
 from mirrorlimb.synthetic.operator import ControllerState, controller_frame, webxr_delta
 from mirrorlimb.wire.webxr import SOURCE_HANDLE
@@ -115,6 +115,11 @@ def _session(robot: Robot, tmp_path: Path) -> list[Path]:
     assert saved is not None
     files.append(saved)
     return files
+
+
+@pytest.fixture(scope="module")
+def panda() -> Robot:
+    return load_robot("panda")
 
 
 @pytest.fixture(scope="module")
@@ -244,3 +249,14 @@ def test_the_udp_stream_judges_datagrams_after_the_start_as_it_did_live() -> Non
     a, b = live._hub.hand["right"].get(), replayed._hub.hand["right"].get()
     assert a is not None and b is not None
     np.testing.assert_array_equal(a.frame.joint_positions, b.frame.joint_positions)
+
+
+def test_a_gripper_robot_carries_its_state_too(panda: Robot) -> None:
+    a = Pipeline(config.Config(robot=panda.name), panda, InputHub())
+    side = next(iter(a.hands))
+    a.hands[side].mapper.closure(0.75)  # the gripper's last output
+    state = json.loads(json.dumps(a.initial_state()))
+    b = Pipeline(config.Config(robot=panda.name), panda, InputHub(), sim=a.sim)
+    assert b.carry_state() != state["carry"]
+    b.restore(state)
+    assert b.carry_state() == state["carry"]
