@@ -260,3 +260,51 @@ def test_a_gripper_robot_carries_its_state_too(panda: Robot) -> None:
     assert b.carry_state() != state["carry"]
     b.restore(state)
     assert b.carry_state() == state["carry"]
+
+
+def test_physics_replays_from_an_episode_opened_with_the_can_in_the_hand(
+    g1: Robot, tmp_path: Path
+) -> None:
+    """The simulated objects of a replay follow the live ones, sleeping ones included: the
+    episode opens mid-carry, with the box and the plate asleep on the table. (Restored awake,
+    a sleeping object settled anew and ended 0.4 mm from the live one.)"""
+    from mirrorlimb.episodes.reader import read_episode
+    from mirrorlimb.synthetic.offline import run_task
+
+    cfg = config.Config(robot=g1.name)
+    p = Pipeline(cfg, g1, InputHub())
+    rec = Recorder(
+        config.replace(cfg, record__dir=str(tmp_path)).record,
+        robot=g1.name,
+        config_text=config.to_toml(cfg),
+        version="test",
+        extra_metadata={"joint_names": json.dumps(list(g1.joint_names))},
+    )
+    p.hub.raw_sink = rec.raw_sink
+
+    def on_tick(pp: Pipeline, phase: str) -> None:
+        if phase == "carry" and not rec.recording:
+            rec.start(metadata={"initial_state": pp.initial_state(), "scene": pp.scene_state()})
+
+    run_task(cfg, g1, 4, pipeline=p, recorder=rec, on_tick=on_tick)
+    path = rec.stop()
+    assert path is not None
+    out = tmp_path / "replayed.mcap"
+    result = replay(path, check=True, out=out)
+    assert result.mismatched_ticks == 0 and result.max_abs_diff_rad == 0.0
+
+    def objects(f: Path) -> np.ndarray:
+        last: dict[str, Any] = {}
+        for _, _, m in read_episode(f, {"/tf"}):
+            last = m
+        return np.array(
+            [
+                [t["translation"][k] for k in "xyz"]
+                for t in last["transforms"]
+                if t["child_frame_id"].startswith("object/")
+            ]
+        )
+
+    live, replayed = objects(path), objects(out)
+    assert live.shape == replayed.shape and live.shape[0] >= 3
+    assert np.abs(live - replayed).max() < 1e-5

@@ -22,6 +22,13 @@ from mirrorlimb.robots import Robot
 from mirrorlimb.sim.gl import ensure_headless_gl
 from mirrorlimb.sim.mjcf import build_mjmodel
 
+#: MuJoCo's island-sleeping state (arrays and counts), carried into an episode's initial state
+_SLEEP_ARRAYS = (
+    "tree_asleep", "tree_awake", "body_awake", "body_awake_ind", "dof_awake_ind",
+    "parent_awake_ind",
+)  # fmt: skip
+_SLEEP_COUNTS = ("nbody_awake", "nparent_awake", "ntree_awake", "nv_awake")
+
 
 class Sim:
     """One MuJoCo world: robot + scene, position-controlled, stepped by the caller.
@@ -245,6 +252,10 @@ class Sim:
             "time": float(d.time),
             # the constraint solver starts from it: without it contacts resolve differently
             "qacc_warmstart": d.qacc_warmstart.tolist(),
+            # which objects sleep (MuJoCo keeps it outside mj_getState's state): restored as
+            # awake, a resting object settles anew and drifts ~0.4 mm from the live one
+            "sleep": {k: getattr(d, k).tolist() for k in _SLEEP_ARRAYS},
+            "sleep_counts": {k: int(getattr(d, k)) for k in _SLEEP_COUNTS},
         }
 
     def restore(self, state: Mapping[str, Any]) -> None:
@@ -260,6 +271,13 @@ class Sim:
         warm = state.get("qacc_warmstart")
         if warm is not None:  # after mj_forward, which overwrites it
             d.qacc_warmstart[:] = warm
+        sleep = state.get("sleep")
+        if sleep is not None:  # after mj_forward too, which wakes every tree
+            for k in _SLEEP_ARRAYS:
+                getattr(d, k)[:] = sleep[k]
+            for k, v in state.get("sleep_counts", {}).items():
+                if k in _SLEEP_COUNTS:
+                    setattr(d, k, int(v))
 
     def contacts(self) -> list[tuple[str, str]]:
         """Body-name pairs of the active contacts (for tests and diagnostics)."""
