@@ -154,3 +154,22 @@ def xr_scene_page(port: int, token: str) -> Iterator[Any]:
         yield pg
         browser.close()
     assert errors == []
+
+
+def offline_recorder(cfg: Any, robot: Any, out_dir: Path, hub: Any) -> Any:
+    """A Recorder for an offline pipeline's episodes in ``out_dir``, as the daemon makes one
+    (the configuration text, the joint names), taking ``hub``'s every payload for replay."""
+    import json
+
+    from mirrorlimb import config
+    from mirrorlimb.episodes.writer import Recorder
+
+    rec = Recorder(
+        config.replace(cfg, record__dir=str(out_dir)).record,
+        robot=robot.name,
+        config_text=config.to_toml(cfg),
+        version="test",
+        extra_metadata={"joint_names": json.dumps(list(robot.joint_names))},
+    )
+    hub.raw_sink = rec.raw_sink
+    return rec

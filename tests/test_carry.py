@@ -15,7 +15,6 @@ from mirrorlimb import config
 from mirrorlimb.control.ik import ArmIK, ArmTarget
 from mirrorlimb.control.pipeline import Pipeline
 from mirrorlimb.episodes.replay import replay
-from mirrorlimb.episodes.writer import Recorder
 from mirrorlimb.errors import RecordingError
 from mirrorlimb.inputs.hub import InputHub
 from mirrorlimb.inputs.udp import HandStream
@@ -24,6 +23,7 @@ from mirrorlimb.robots import Robot, load_robot
 from mirrorlimb.synthetic.hand import PRESETS, SyntheticHandSender, interpolate
 from mirrorlimb.synthetic.operator import ControllerState, controller_frame, webxr_delta
 from mirrorlimb.wire.webxr import SOURCE_HANDLE
+from support import offline_recorder
 
 NS = 1_000_000_000
 TOKEN = "carry-test-token-0123"
@@ -61,14 +61,7 @@ def _session(robot: Robot, tmp_path: Path) -> list[Path]:
     cfg = config.replace(config.Config(robot=robot.name), teleop__mode_right="hand")
     hub = InputHub()
     p = Pipeline(cfg, robot, hub)
-    rec = Recorder(
-        config.replace(cfg, record__dir=str(tmp_path)).record,
-        robot=robot.name,
-        config_text=config.to_toml(cfg),
-        version="test",
-        extra_metadata={"joint_names": json.dumps(list(robot.joint_names))},
-    )
-    hub.raw_sink = rec.raw_sink
+    rec = offline_recorder(cfg, robot, tmp_path, hub)
     p.recorder = rec
     wrist = np.array([0.3, -0.16, 0.9])
     ident = np.array([0.0, 0.0, 0.0, 1.0])
@@ -273,14 +266,7 @@ def test_physics_replays_from_an_episode_opened_with_the_can_in_the_hand(
 
     cfg = config.Config(robot=g1.name)
     p = Pipeline(cfg, g1, InputHub())
-    rec = Recorder(
-        config.replace(cfg, record__dir=str(tmp_path)).record,
-        robot=g1.name,
-        config_text=config.to_toml(cfg),
-        version="test",
-        extra_metadata={"joint_names": json.dumps(list(g1.joint_names))},
-    )
-    p.hub.raw_sink = rec.raw_sink
+    rec = offline_recorder(cfg, g1, tmp_path, p.hub)
 
     def on_tick(pp: Pipeline, phase: str) -> None:
         if phase == "carry" and not rec.recording:

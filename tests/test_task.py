@@ -18,13 +18,12 @@ from mirrorlimb.control.pipeline import Pipeline
 from mirrorlimb.control.task import TaskMonitor
 from mirrorlimb.episodes.reader import read_episode, read_metadata, read_outcome
 from mirrorlimb.episodes.replay import replay
-from mirrorlimb.episodes.writer import Recorder
 from mirrorlimb.errors import RobotError, StateError
 from mirrorlimb.inputs.hub import InputHub
 from mirrorlimb.robots import Robot, load_robot, load_robot_dir, robot_folder
 from mirrorlimb.robots.task import TaskDef, sample_layout
 from mirrorlimb.synthetic.offline import run_task
-from support import task_done_in_recording
+from support import offline_recorder, task_done_in_recording
 
 
 @pytest.fixture(scope="module")
@@ -180,14 +179,7 @@ def test_reset_is_refused_while_engaged_and_lays_out_the_next_seed(g1: Robot) ->
 def _recorded_run(tmp_path: Path, robot: Robot, seed: int, mode: str) -> tuple[Path, object]:
     cfg = config.Config(robot=robot.name)
     p = Pipeline(cfg, robot, InputHub())
-    rec = Recorder(
-        config.replace(cfg, record__dir=str(tmp_path)).record,
-        robot=robot.name,
-        config_text=config.to_toml(cfg),
-        version="test",
-        extra_metadata={"joint_names": json.dumps(list(robot.joint_names))},
-    )
-    p.hub.raw_sink = rec.raw_sink  # every payload, for replay
+    rec = offline_recorder(cfg, robot, tmp_path, p.hub)  # every payload, for replay
     rec.start(metadata={"initial_state": p.initial_state(), "scene": p.scene_state()})
     try:
         run = run_task(cfg, robot, seed, mode=mode, pipeline=p, recorder=rec)
