@@ -1,8 +1,8 @@
 """The web path's own CPU cost per controller frame, event-loop lag, and where the time goes.
 
     python benchmarks/web_cost.py [--quick] [--channel websocket|socketio|both]
-                                  [--mode handler|floor|both] [--runs N] [--no-profile]
-                                  [--no-compress] [--loop asyncio|uvloop]
+                                  [--mode handler|floor|both|all] [--runs N] [--no-profile]
+                                  [--no-compress] [--loop uvloop|asyncio]
     (prints one JSON object; full: 15 s windows, quick: 5 s)
 
 The daemon's web server (:class:`mirrorlimb.transport.web.WebServer`, configured from the
@@ -21,6 +21,11 @@ Per channel two modes (``--mode``, alternating run by run): ``<channel>``, the d
 handler (checks, raw sink, decode, hub); ``<channel>_floor``, the same server with that handler
 replaced by one that only counts the frame: what the websocket / TLS / asyncio stack (and for
 Socket.IO, its layers) costs by itself, which no change to our handler can remove.
+``--mode all`` adds ``bare``: the same payload text, the same TLS certificate and event loop,
+but a plain TLS stream (``asyncio.Protocol`` counting each ``data_received``) with no
+websocket, HTTP or handler at all: what this machine charges the process for one small TLS
+record arriving every 11 ms, the floor below any server of this design. (For reference, not
+a mode the daemon can run.)
 
 Per mode and run, two measurement windows (after a warm-up second):
 
@@ -59,6 +64,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import cProfile
 import dataclasses
 import json
@@ -114,6 +120,9 @@ async def _client(port: int, cafile: str, seconds: float, compress: bool, channe
     from mirrorlimb.synthetic import operator
 
     ctx = ssl.create_default_context(cafile=cafile)
+    if channel == "bare":
+        await _bare_client(port, ctx, seconds)
+        return
     session = aiohttp.ClientSession(connector=aiohttp.TCPConnector(ssl=ctx))
     sio = socketio.AsyncClient(
         http_session=session,
@@ -148,6 +157,27 @@ async def _client(port: int, cafile: str, seconds: float, compress: bool, channe
             await ws.close()
         await sio.disconnect()
         await session.close()
+
+
+async def _bare_client(port: int, ctx: ssl.SSLContext, seconds: float) -> None:
+    """The same frames as :func:`_client`'s input socket, written to a plain TLS stream."""
+    from mirrorlimb.synthetic import operator
+
+    _reader, writer = await asyncio.open_connection("127.0.0.1", port, ssl=ctx)
+    try:
+        period = 1.0 / RATE_HZ
+        t0 = time.monotonic()
+        k = 0
+        while (t := time.monotonic() - t0) <= seconds:
+            payload = json.dumps(operator.controller_frame(k, _script(t)), separators=(",", ":"))
+            writer.write(("controller-data\n" + payload).encode())
+            await writer.drain()
+            k += 1
+            await asyncio.sleep(max(0.0, t0 + k * period - time.monotonic()))
+    finally:
+        writer.close()
+        with contextlib.suppress(Exception):
+            await writer.wait_closed()
 
 
 # -- measurement in the daemon process -------------------------------------------------------
@@ -415,7 +445,10 @@ async def run_mode(
     only counts the frame), channel ``socketio`` or ``websocket``."""
     channel, _, floor = mode.partition("_")
     srv = Server(data_dir)
-    await srv.web.start()
+    bare = await _start_bare(srv) if channel == "bare" else None
+    if bare is None:
+        await srv.web.start()
+    port = srv.web.port if bare is None else bare.sockets[0].getsockname()[1]
     idle = await _idle_cpu_percent()
     if floor:
         from mirrorlimb.wire.webxr import EVENT_HANDLE, STREAM_HANDLE
@@ -431,9 +464,10 @@ async def run_mode(
 
         srv.web.sio.on(EVENT_HANDLE, count_only)
         srv.web.handle_payload = count_only_payload  # type: ignore[method-assign]
-    client_s = seconds * (2 + (not floor) + profile) + warmup_s + 10.0
+    handler = not floor and bare is None
+    client_s = seconds * (2 + handler + profile) + warmup_s + 10.0
     client = subprocess.Popen(
-        [sys.executable, __file__, "--client", str(srv.web.port), str(srv.cert.path),
+        [sys.executable, __file__, "--client", str(port), str(srv.cert.path),
          str(client_s), "1" if compress else "0", channel],
     )  # fmt: skip
     try:
@@ -445,7 +479,7 @@ async def run_mode(
         await asyncio.sleep(warmup_s)
         out = await _window(srv, seconds, profile=False)
         out.update(await _window(srv, seconds, profile=False, probe=True))
-        if not floor:
+        if handler:
             out["in_place_us"] = await _breakdown_window(srv, seconds)
         if profile:
             out["profile"] = await _window(srv, seconds, profile=True)
@@ -454,8 +488,28 @@ async def run_mode(
     finally:
         client.terminate()
         client.wait(10)
-        await srv.web.close()
+        if bare is None:
+            await srv.web.close()
+        else:
+            bare.close()
+            await bare.wait_closed()
     return out
+
+
+async def _start_bare(srv: Server) -> asyncio.Server:
+    """``bare``: a TLS server with the daemon's certificate whose protocol only counts each
+    chunk of received bytes as a frame (each of the client's writes arrives as one)."""
+    from mirrorlimb.wire.webxr import STREAM_HANDLE
+
+    stats = srv.hub.stats[STREAM_HANDLE]
+
+    class Count(asyncio.Protocol):
+        def data_received(self, data: bytes) -> None:
+            stats.accepted(0)
+
+    ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+    ctx.load_cert_chain(srv.cert.path, srv.cert.key_path)
+    return await asyncio.get_running_loop().create_server(Count, "127.0.0.1", 0, ssl=ctx)
 
 
 def _commit() -> str | None:
@@ -528,7 +582,10 @@ def main(argv: list[str] | None = None) -> int:
         "--channel", choices=("socketio", "websocket", "both"), default="both",
         help="how the operator sends: Socket.IO events or the input socket (/ws/input)",
     )  # fmt: skip
-    ap.add_argument("--mode", choices=("handler", "floor", "both"), default="both")
+    ap.add_argument(
+        "--mode", choices=("handler", "floor", "both", "all"), default="both",
+        help="the daemon's handler, the stack alone (floor), both; all: both and bare TLS",
+    )  # fmt: skip
     ap.add_argument("--runs", type=int, default=1, help="windows per mode (alternating)")
     ap.add_argument("--no-profile", action="store_true", help="skip the profiled window")
     ap.add_argument(
@@ -536,8 +593,9 @@ def main(argv: list[str] | None = None) -> int:
         help="the client does not offer permessage-deflate (browsers do)",
     )  # fmt: skip
     ap.add_argument(
-        "--loop", choices=("asyncio", "uvloop"), default="asyncio",
-        help="the server's event loop",
+        "--loop", choices=("uvloop", "asyncio"), default="uvloop",
+        help="the server's event loop (serve's default: uvloop; the profile sees into asyncio's "
+        "only)",
     )  # fmt: skip
     ap.add_argument("--client", nargs=5, metavar=("PORT", "CA", "SECONDS", "COMPRESS", "CHANNEL"),
                     help=argparse.SUPPRESS)  # fmt: skip
@@ -547,8 +605,10 @@ def main(argv: list[str] | None = None) -> int:
         asyncio.run(_client(int(port), cafile, float(secs), compress == "1", channel))
         return 0
     channels = ["websocket", "socketio"] if args.channel == "both" else [args.channel]
-    kinds = ["", "_floor"] if args.mode == "both" else ["" if args.mode == "handler" else "_floor"]
+    kinds = {"handler": [""], "floor": ["_floor"]}.get(args.mode, ["", "_floor"])
     modes = [c + k for c in channels for k in kinds]
+    if args.mode == "all":
+        modes.append("bare")
     seconds = 5.0 if args.quick else 15.0
     loop_factory = None
     if args.loop == "uvloop":
