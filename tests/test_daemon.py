@@ -311,6 +311,11 @@ async def test_reset_api_status_objects_and_task(daemon: Daemon) -> None:
     await asyncio.sleep(0.3)
     rs = (await api.status())["robot_state"]
     assert rs["task"]["seed"] == 11 and rs["objects"]["can"]["position"] != before
+    # the real-time factor counts the simulated time of every tick, not the reset's clock
+    sim, loop = daemon.pipeline.sim, daemon.control
+    stepped_s = sim.elapsed_s - loop.start_sim_s
+    assert sim.time_s < stepped_s - 0.2  # the sim's own clock restarted at the reset
+    assert abs(stepped_s - loop.ticks * loop.period_ns / 1e9) <= 2 * loop.period_ns / 1e9
     bad = DaemonApi("127.0.0.1", daemon.web.port, "wrong-token", cafile=daemon.cert.path)
     with pytest.raises(RuntimeError, match="401"):
         await bad.reset()

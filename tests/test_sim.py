@@ -114,12 +114,15 @@ def test_reset_restores_home_and_objects(sim: Sim) -> None:
         sim.model.jnt_qposadr[mujoco.mj_name2id(sim.model, mujoco.mjtObj.mjOBJ_JOINT, "box")]
     ] += 0.1
     sim.set_command(r.q_lower_rad)
+    elapsed0 = sim.elapsed_s
     sim.step(50)
     sim.reset()
     assert np.allclose(sim.q_rad(), r.q_home_rad)
     assert np.allclose(sim.command(), r.q_home_rad)
     assert np.allclose(sim.body_position("box"), box0)
     assert sim.time_s == 0.0
+    # what a real-time factor needs keeps counting across the reset
+    assert sim.elapsed_s - elapsed0 == pytest.approx(50 * sim.model.opt.timestep)
     q = r.q_home_rad.copy()
     q[1] += 0.2
     sim.reset(q)

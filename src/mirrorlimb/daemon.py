@@ -121,6 +121,7 @@ class ControlLoop:
         self.ticks = 0
         self.errors = 0
         self.start_ns = 0
+        self.start_sim_s = 0.0  # the sim's elapsed_s when the loop started
         self.last_tick_ns = 0
         self._after_tick = after_tick
         self._after_input_step = after_input_step
@@ -187,6 +188,7 @@ class ControlLoop:
         clock = self._clock_ns
         period = self.period_ns
         wake = self._wake
+        self.start_sim_s = self.pipeline.sim.elapsed_s
         self.start_ns = next_ns = clock()
         while not self._stop.is_set():
             now = clock()
@@ -883,7 +885,9 @@ class Daemon:
         gate.update({side + "_hand": dict(h.gate.counts) for side, h in p.hands.items()})
         control = self.control.snapshot(now)
         wall = (now - self.control.start_ns) / NS if self.control.start_ns else 0.0
-        control["real_time_factor"] = round(p.sim.time_s / wall, 3) if wall > 0 else 0.0
+        # simulated time stepped by the loop (across resets: sim.time_s restarts at each)
+        sim_s = p.sim.elapsed_s - self.control.start_sim_s
+        control["real_time_factor"] = round(sim_s / wall, 3) if wall > 0 else 0.0
         recording = self.recorder.stats()
         recording["state"] = (
             "error" if recording.get("error") else "recording" if recording["recording"] else "idle"

@@ -79,6 +79,7 @@ class Sim:
         self._obj_pose = np.zeros((len(objects), 7))
         self._renderers: dict[tuple[str, int, int], mujoco.Renderer] = {}
         self._closed = False
+        self.steps_total = 0  # physics steps since construction, across resets and restores
         self.reset()
 
     # -- state ---------------------------------------------------------------------------
@@ -91,6 +92,12 @@ class Sim:
     def time_s(self) -> float:
         """Simulated time since the last reset, s."""
         return float(self.data.time)
+
+    @property
+    def elapsed_s(self) -> float:
+        """Simulated time stepped since construction, s: what a real-time factor compares
+        with the wall clock (:attr:`time_s` starts again at each reset)."""
+        return self.steps_total * float(self.model.opt.timestep)
 
     def reset(self, q_rad: NDArray[np.floating] | None = None) -> None:
         """Reset the world: objects to their initial poses, robot to ``q_rad`` (default home).
@@ -134,6 +141,7 @@ class Sim:
             raise ValueError(f"n_steps = {n_steps}: must be >= 0")
         if n_steps:
             mujoco.mj_step(self.model, self.data, nstep=n_steps)
+            self.steps_total += n_steps
 
     def q_rad(self, out: F64 | None = None) -> F64:
         """Measured joint positions, (n,) in ``robot.joint_names`` order."""
