@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from mirrorlimb.episodes.reader import EpisodeReader, image_bytes, read_episode
+from mirrorlimb.episodes.survey import survey_episode
 from mirrorlimb.robots import load_robot
 from support import task_done_in_recording
 
@@ -37,6 +38,11 @@ def test_demo_g1_does_the_task_with_controller_then_hand(tmp_path: Path) -> None
     # the tracked hand grasps and lifts (its placing, timed by the wall clock of a loaded
     # machine, is measured offline: benchmarks/task.py --mode hand)
     assert hand["lifted"], hand
+    # the operator streams without a pause, as a headset does (it paused ~190 ms to look at
+    # the grasp: `mirrorlimb info` warned of the gap in every demo episode)
+    for f in files:
+        warnings = survey_episode(f)["warnings"]
+        assert not [w for w in warnings if w["kind"] == "gap" and "/input/" in w["detail"]], f
     reader = EpisodeReader(files[0])
     topics = {t for t, _, _ in reader.messages()}
     assert reader.complete

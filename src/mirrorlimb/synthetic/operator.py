@@ -252,12 +252,20 @@ async def run_demo_operator(
     op = ControllerOperator(f"https://{host}:{port}", token, cafile=cafile)
     await op.connect()
     try:
-        # up to the end of the lift; then a look at where the object sits in the hand, and
-        # the placing is aimed at that (as a person watching the robot would)
+        # after the lift, a look at where the object sits in the hand, and the placing is
+        # aimed at that (as a person watching the robot would); the controller keeps
+        # streaming meanwhile, as a headset does
         t_look = ENGAGE_AT_S + plan.time_of("lift") + 0.2
-        await op.run(script, t_look)
-        await _look_at_grasp(api, plan, task.object, side)
-        await op.run(script, duration + 1.0, t_from=t_look)
+        t_start = time.monotonic()
+        run = asyncio.create_task(op.run(script, duration + 1.0))
+        try:
+            await asyncio.sleep(max(0.0, t_start + t_look - time.monotonic()))
+            if not run.done():
+                await _look_at_grasp(api, plan, task.object, side)
+        except BaseException:
+            run.cancel()
+            raise
+        await run
         report.controller_frames = op.sent
         report.phases.append("controller")
     finally:
