@@ -313,7 +313,7 @@ async def test_reset_api_status_objects_and_task(daemon: Daemon) -> None:
     assert rs["task"]["seed"] == 11 and rs["objects"]["can"]["position"] != before
     # the real-time factor counts the simulated time of every tick, not the reset's clock
     sim, loop = daemon.pipeline.sim, daemon.control
-    stepped_s = sim.elapsed_s - loop.start_sim_s
+    stepped_s = sim.elapsed_s - daemon.sim_s_at_start
     assert sim.time_s < stepped_s - 0.2  # the sim's own clock restarted at the reset
     assert abs(stepped_s - loop.ticks * loop.period_ns / 1e9) <= 2 * loop.period_ns / 1e9
     bad = DaemonApi("127.0.0.1", daemon.web.port, "wrong-token", cafile=daemon.cert.path)

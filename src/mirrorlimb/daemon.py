@@ -121,7 +121,6 @@ class ControlLoop:
         self.ticks = 0
         self.errors = 0
         self.start_ns = 0
-        self.start_sim_s = 0.0  # the sim's elapsed_s when the loop started
         self.last_tick_ns = 0
         self._after_tick = after_tick
         self._after_input_step = after_input_step
@@ -188,7 +187,6 @@ class ControlLoop:
         clock = self._clock_ns
         period = self.period_ns
         wake = self._wake
-        self.start_sim_s = self.pipeline.sim.elapsed_s
         self.start_ns = next_ns = clock()
         while not self._stop.is_set():
             now = clock()
@@ -387,6 +385,7 @@ class Daemon:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._stop: asyncio.Event | None = None
         self._switch_interval_s: float | None = None  # Python's, while the daemon changed it
+        self.sim_s_at_start = 0.0  # the sim's elapsed_s when the control loop started
         self._robot_state: dict[str, Any] = {}
         self._viewer = Viewer()
         self.url = ""
@@ -457,6 +456,7 @@ class Daemon:
         gc.collect()
         gc.freeze()
         self.gc_watch.install()  # what collections are left from here on: /api/status gc
+        self.sim_s_at_start = self.pipeline.sim.elapsed_s  # only the control thread steps it
         self.control.start()
         if self.record_on_start:
             self._record_action("start")  # on the event loop: see _api_record
@@ -886,7 +886,7 @@ class Daemon:
         control = self.control.snapshot(now)
         wall = (now - self.control.start_ns) / NS if self.control.start_ns else 0.0
         # simulated time stepped by the loop (across resets: sim.time_s restarts at each)
-        sim_s = p.sim.elapsed_s - self.control.start_sim_s
+        sim_s = p.sim.elapsed_s - self.sim_s_at_start
         control["real_time_factor"] = round(sim_s / wall, 3) if wall > 0 else 0.0
         recording = self.recorder.stats()
         recording["state"] = (
