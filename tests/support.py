@@ -156,16 +156,23 @@ def xr_scene_page(port: int, token: str) -> Iterator[Any]:
     assert errors == []
 
 
+#: An offline pipeline ticks many times faster than real time, and on a loaded machine the
+#: writer thread falls behind it: the daemon's queue (4096) then drops messages (CI dropped
+#: one /input/raw payload and the replay of that episode differed). Room for a whole episode.
+OFFLINE_QUEUE_SIZE = 500_000
+
+
 def offline_recorder(cfg: Any, robot: Any, out_dir: Path, hub: Any) -> Any:
     """A Recorder for an offline pipeline's episodes in ``out_dir``, as the daemon makes one
-    (the configuration text, the joint names), taking ``hub``'s every payload for replay."""
+    (the configuration text, the joint names), taking ``hub``'s every payload for replay, with
+    a queue that holds a whole episode (check ``stats()["dropped"]`` after ``stop``)."""
     import json
 
     from mirrorlimb import config
     from mirrorlimb.episodes.writer import Recorder
 
     rec = Recorder(
-        config.replace(cfg, record__dir=str(out_dir)).record,
+        config.replace(cfg, record__dir=str(out_dir), record__queue_size=OFFLINE_QUEUE_SIZE).record,
         robot=robot.name,
         config_text=config.to_toml(cfg),
         version="test",

@@ -105,7 +105,7 @@ def _session(robot: Robot, tmp_path: Path) -> list[Path]:
             state["udp"] = stream.carry_state()  # as the daemon's episode metadata
             rec.start(metadata={"initial_state": state, "scene": p.scene_state()})
     saved = rec.stop()
-    assert saved is not None
+    assert saved is not None and rec.stats()["dropped"] == 0, rec.stats()["dropped_by_topic"]
     files.append(saved)
     return files
 
@@ -274,7 +274,7 @@ def test_physics_replays_from_an_episode_opened_with_the_can_in_the_hand(
 
     run_task(cfg, g1, 4, pipeline=p, recorder=rec, on_tick=on_tick)
     path = rec.stop()
-    assert path is not None
+    assert path is not None and rec.stats()["dropped"] == 0, rec.stats()["dropped_by_topic"]
     out = tmp_path / "replayed.mcap"
     result = replay(path, check=True, out=out)
     assert result.mismatched_ticks == 0 and result.max_abs_diff_rad == 0.0

@@ -186,7 +186,7 @@ def _recorded_run(tmp_path: Path, robot: Robot, seed: int, mode: str) -> tuple[P
     finally:
         assert p.task is not None
         path = rec.stop(final_metadata={"outcome": p.task.outcome()})
-    assert path is not None
+    assert path is not None and rec.stats()["dropped"] == 0, rec.stats()["dropped_by_topic"]
     return path, run
 
 
