@@ -259,7 +259,7 @@ async def test_the_fanout_waits_for_room_between_control_steps_but_not_past_its_
     try:
         await _until(lambda: all(o.poses for o in observers))
         await asyncio.sleep(0.2)
-        turns0, waits0 = fan.turns, fan.waits
+        turns0, waits0, coalesced0 = fan.turns, fan.waits, fan.coalesced
         ctl_got, *got = await _record([ctl, *observers], 2.0)
         turns, waits = fan.turns - turns0, fan.waits - waits0
         assert turns >= 60, turns  # one chunk a turn here (at most two observers a group)
@@ -267,7 +267,10 @@ async def test_the_fanout_waits_for_room_between_control_steps_but_not_past_its_
             assert waits <= 0.5 * turns, (turns, waits)  # only for a tick now and then
         else:
             assert waits >= 0.8 * turns, (turns, waits)
-        assert fan.coalesced == 0
+        # a wait past its turn would have the next turn replace nearly every one; a slow
+        # moment of a loaded machine may replace a few (CI once counted 12 over a whole test)
+        coalesced = fan.coalesced - coalesced0
+        assert coalesced <= 0.1 * turns, (coalesced, turns)
         n_ctl = len(ctl_got["poses"])
         assert n_ctl >= 90, n_ctl
         for g in got:
